@@ -1,5 +1,10 @@
 """Task names -> constructors, as a literal dict of partials.
 
+Task ids are versioned (`navigation-6-v0`); the unversioned name is an alias
+of the latest version. A change to a task's dynamics, reward, observation or
+reset adds a new version (keeping the old one constructible where cheap) and
+a line in CHANGELOG.md.
+
 `make("navigation-6", backend="mjx", episode_length=50)` builds the task
 with those config overrides; nested config fields are dataclasses and can be
 given whole (`scales=Scales(...)`).
@@ -17,23 +22,46 @@ _ROBOT_COUNTS = range(2, 16)
 
 TASKS = {
     **{
-        f"navigation-{n}": functools.partial(navigation.Navigation, navigation.default_config, num_robots=n)
+        f"navigation-{n}-v0": functools.partial(navigation.Navigation, navigation.default_config, num_robots=n)
         for n in _ROBOT_COUNTS
     },
 }
 
 
+
+def _aliases() -> dict[str, str]:
+    """Unversioned name -> its latest versioned id."""
+    latest: dict[str, tuple[int, str]] = {}
+    for tid in TASKS:
+        base, _, v = tid.rpartition("-v")
+        if base not in latest or int(v) > latest[base][0]:
+            latest[base] = (int(v), tid)
+    return {base: tid for base, (_, tid) in latest.items()}
+
+
+ALIASES = _aliases()
+
+
 def registered_tasks() -> list[str]:
+    """Every versioned task id."""
     return sorted(TASKS)
+
+
+def resolve(name: str) -> str:
+    """The versioned id for `name` (itself, or the latest version of an alias)."""
+    if name in TASKS:
+        return name
+    if name in ALIASES:
+        return ALIASES[name]
+    close = difflib.get_close_matches(name, list(TASKS) + list(ALIASES), n=3)
+    hint = f"; did you mean {close}?" if close else ""
+    raise ValueError(f"unknown task name {name!r}{hint} (see registered_tasks())")
 
 
 def make(name: str, backend: str = "native", **overrides) -> core.MultiAgentEnv:
     """Builds a registered task. `backend` is "native" (MuJoCo C on CPU
     threads, the default on CPU) or "mjx"."""
-    if name not in TASKS:
-        close = difflib.get_close_matches(name, TASKS, n=3)
-        hint = f"; did you mean {close}?" if close else ""
-        raise ValueError(f"unknown task name {name!r}{hint} (see registered_tasks())")
+    name = resolve(name)
     part = TASKS[name]
     env_cls, default_config = part.func, part.args[0]
     cfg = default_config()
