@@ -9,8 +9,7 @@ from __future__ import annotations
 import importlib
 
 # name -> module under algorithms/
-ALGORITHMS = {
-}
+ALGORITHMS = {}
 
 
 def get(name: str):

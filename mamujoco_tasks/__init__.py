@@ -1,8 +1,8 @@
 """MuJoCo-physics tasks for cooperative multi-robot RL.
 
-    env = mamujoco_tasks.make("navigation-3", backend="native")
-    state = env.reset(jax.random.key(0))
-    state = env.step(state, actions)   # actions: int32 [env.num_agents]
+env = mamujoco_tasks.make("navigation-3", backend="native")
+state = env.reset(jax.random.key(0))
+state = env.step(state, actions)   # actions: int32 [env.num_agents]
 """
 
 from mamujoco_tasks.core import MultiAgentEnv, State

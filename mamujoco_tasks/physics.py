@@ -184,7 +184,9 @@ class NativeBackend:
         state = np.concatenate(
             [np.reshape(np.asarray(x, np.float64), (nbatch, -1)) for x in (time, qpos, qvel, act)], axis=1
         )
-        control = np.repeat(np.reshape(np.asarray(ctrl, np.float64), (nbatch, 1, m.nu)), self.n_substeps, axis=1)
+        control = np.repeat(
+            np.reshape(np.asarray(ctrl, np.float64), (nbatch, 1, m.nu)), self.n_substeps, axis=1
+        )
         out_state, out_sens = self._rollout.rollout(
             m,
             self._datas,
@@ -211,15 +213,26 @@ class NativeBackend:
 
     def forward(self, physics: Physics) -> Physics:
         out = jax.pure_callback(
-            self._host_forward, self._shapes, physics.time, physics.qpos, physics.qvel, physics.act,
+            self._host_forward,
+            self._shapes,
+            physics.time,
+            physics.qpos,
+            physics.qvel,
+            physics.act,
             vmap_method="broadcast_all",
         )
         return Physics(*out)
 
     def step(self, physics: Physics, ctrl: jax.Array) -> Physics:
         out = jax.pure_callback(
-            self._host_step, self._shapes, physics.time, physics.qpos, physics.qvel, physics.act,
-            ctrl.astype(jnp.float32), vmap_method="broadcast_all",
+            self._host_step,
+            self._shapes,
+            physics.time,
+            physics.qpos,
+            physics.qvel,
+            physics.act,
+            ctrl.astype(jnp.float32),
+            vmap_method="broadcast_all",
         )
         return Physics(*out)
 

@@ -46,7 +46,10 @@ class RobotTeam:
         self.qpos_adr = np.array([j.qposadr[0] for j in root])  # [N] start of (x y z qw qx qy qz)
         self.qvel_adr = np.array([j.dofadr[0] for j in root])  # [N] start of (vx vy vz wx wy wz)
         self.act_ids = np.array(
-            [[m.actuator(f"robot{i}/wheel_left").id, m.actuator(f"robot{i}/wheel_right").id] for i in range(n)]
+            [
+                [m.actuator(f"robot{i}/wheel_left").id, m.actuator(f"robot{i}/wheel_right").id]
+                for i in range(n)
+            ]
         )
         # pair_adr[i, j]: sensordata address of the [found, dist] of bumpers i and j (-1 on the diagonal)
         self.pair_adr = -np.ones((n, n), dtype=np.int32)
@@ -130,8 +133,14 @@ class RobotTeam:
         v = self.lin_vel(ph)
         fwd = jnp.cos(yaw) * v[:, 0] + jnp.sin(yaw) * v[:, 1]
         return jnp.concatenate(
-            [fwd[:, None], self.yaw_rate(ph)[:, None], jnp.cos(yaw)[:, None], jnp.sin(yaw)[:, None],
-             self.pos(ph)], -1
+            [
+                fwd[:, None],
+                self.yaw_rate(ph)[:, None],
+                jnp.cos(yaw)[:, None],
+                jnp.sin(yaw)[:, None],
+                self.pos(ph),
+            ],
+            -1,
         )
 
     def nearest_others(self, ph: physics_lib.Physics, k: int) -> jax.Array:

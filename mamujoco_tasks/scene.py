@@ -103,13 +103,25 @@ def add_robots(spec: mujoco.MjSpec, n: int, cfg: SceneConfig) -> list[str]:
     """
     prefixes = [f"robot{i}/" for i in range(n)]
     for i, p in enumerate(prefixes):
-        attach(spec, "diffdrive", p, pos=(0.4 * i, 0.0, 0.0), color=agent_color(i),
-               geoms_to_color=("chassis", "bumper"))
+        attach(
+            spec,
+            "diffdrive",
+            p,
+            pos=(0.4 * i, 0.0, 0.0),
+            color=agent_color(i),
+            geoms_to_color=("chassis", "bumper"),
+        )
     for i, j in itertools.combinations(range(n), 2):
         g1, g2 = f"{prefixes[i]}bumper", f"{prefixes[j]}bumper"
-        spec.add_pair(name=f"bumper_{i}_{j}", geomname1=g1, geomname2=g2,
-                      margin=0.0, gap=cfg.sense_range, condim=3,
-                      friction=[0.3, 0.3, 0.005, 0.0001, 0.0001])
+        spec.add_pair(
+            name=f"bumper_{i}_{j}",
+            geomname1=g1,
+            geomname2=g2,
+            margin=0.0,
+            gap=cfg.sense_range,
+            condim=3,
+            friction=[0.3, 0.3, 0.005, 0.0001, 0.0001],
+        )
         sensor = spec.add_sensor(name=f"bumper_{i}_{j}", type=mujoco.mjtSensor.mjSENS_CONTACT)
         sensor.objtype = mujoco.mjtObj.mjOBJ_GEOM
         sensor.objname = g1

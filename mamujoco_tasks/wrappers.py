@@ -79,8 +79,13 @@ class EpisodeStatsWrapper(Wrapper):
         state = self.env.reset(key)
         z = jnp.zeros(())
         info = dict(state.info)
-        info.update(episode_return=z, episode_length=jnp.zeros((), jnp.int32), returned_episode_return=z,
-                    returned_episode_length=jnp.zeros((), jnp.int32), returned_episode=jnp.array(False))
+        info.update(
+            episode_return=z,
+            episode_length=jnp.zeros((), jnp.int32),
+            returned_episode_return=z,
+            returned_episode_length=jnp.zeros((), jnp.int32),
+            returned_episode=jnp.array(False),
+        )
         return state.replace(info=info)
 
     def step(self, state, actions):
