@@ -58,9 +58,7 @@ class BaseConfig:
 def n_substeps(cfg: BaseConfig) -> int:
     n = cfg.ctrl_dt / cfg.scene.sim_dt
     if n < 1 or abs(n - round(n)) > 1e-6:
-        raise ValueError(
-            f"ctrl_dt ({cfg.ctrl_dt}) must be a whole multiple of scene.sim_dt ({cfg.scene.sim_dt})"
-        )
+        raise ValueError(f"ctrl_dt ({cfg.ctrl_dt}) must be a whole multiple of scene.sim_dt ({cfg.scene.sim_dt})")
     return int(round(n))
 
 

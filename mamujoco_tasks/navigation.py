@@ -123,9 +123,7 @@ class Navigation(core.MultiAgentEnv):
         reward = sc.coverage * terms["coverage"] + sc.collision * terms["collision"]
         reward = reward + sc.proximity * terms["proximity"]
         metrics = {f"reward/{k}": v.mean() for k, v in terms.items()}
-        metrics["landmarks_occupied"] = (
-            (d.min(axis=0) < self.config.occupied_radius).sum().astype(jnp.float32)
-        )
+        metrics["landmarks_occupied"] = (d.min(axis=0) < self.config.occupied_radius).sum().astype(jnp.float32)
         metrics["collisions"] = touching.sum().astype(jnp.float32) / 2
         return task, reward, metrics, jnp.array(False)
 

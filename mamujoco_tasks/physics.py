@@ -114,9 +114,7 @@ class MjxBackend:
         self._reach = np.array([s[3] for s in sensors], dtype=np.float32)
         slots = []
         for _, g1, g2, _ in sensors:
-            match = np.where(
-                ((geom[:, 0] == g1) & (geom[:, 1] == g2)) | ((geom[:, 0] == g2) & (geom[:, 1] == g1))
-            )[0]
+            match = np.where(((geom[:, 0] == g1) & (geom[:, 1] == g2)) | ((geom[:, 0] == g2) & (geom[:, 1] == g1)))[0]
             if len(match) == 0:
                 raise ValueError(f"no MJX contact slot for contact sensor geoms {g1}, {g2}")
             slots.append(match[0])  # sphere-sphere pairs have exactly one slot
@@ -173,9 +171,7 @@ class NativeBackend:
         m = self.mj_model
         i = np.cumsum([1, m.nq, m.nv])
         parts = (state[:, 0], state[:, 1 : i[1]], state[:, i[1] : i[2]], state[:, i[2] :], sensordata)
-        return tuple(
-            np.asarray(p, np.float32).reshape(batch_shape + s.shape) for p, s in zip(parts, self._shapes)
-        )
+        return tuple(np.asarray(p, np.float32).reshape(batch_shape + s.shape) for p, s in zip(parts, self._shapes))
 
     def _host_step(self, time, qpos, qvel, act, ctrl):
         m = self.mj_model
@@ -184,9 +180,7 @@ class NativeBackend:
         state = np.concatenate(
             [np.reshape(np.asarray(x, np.float64), (nbatch, -1)) for x in (time, qpos, qvel, act)], axis=1
         )
-        control = np.repeat(
-            np.reshape(np.asarray(ctrl, np.float64), (nbatch, 1, m.nu)), self.n_substeps, axis=1
-        )
+        control = np.repeat(np.reshape(np.asarray(ctrl, np.float64), (nbatch, 1, m.nu)), self.n_substeps, axis=1)
         out_state, out_sens = self._rollout.rollout(
             m,
             self._datas,

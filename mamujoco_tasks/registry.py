@@ -22,9 +22,7 @@ _ROBOT_COUNTS = range(2, 16)
 
 TASKS = {
     **{
-        f"navigation-{n}-v0": functools.partial(
-            navigation.Navigation, navigation.default_config, num_robots=n
-        )
+        f"navigation-{n}-v0": functools.partial(navigation.Navigation, navigation.default_config, num_robots=n)
         for n in _ROBOT_COUNTS
     },
 }

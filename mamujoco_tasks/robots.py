@@ -46,10 +46,7 @@ class RobotTeam:
         self.qpos_adr = np.array([j.qposadr[0] for j in root])  # [N] start of (x y z qw qx qy qz)
         self.qvel_adr = np.array([j.dofadr[0] for j in root])  # [N] start of (vx vy vz wx wy wz)
         self.act_ids = np.array(
-            [
-                [m.actuator(f"robot{i}/wheel_left").id, m.actuator(f"robot{i}/wheel_right").id]
-                for i in range(n)
-            ]
+            [[m.actuator(f"robot{i}/wheel_left").id, m.actuator(f"robot{i}/wheel_right").id] for i in range(n)]
         )
         # pair_adr[i, j]: sensordata address of the [found, dist] of bumpers i and j (-1 on the diagonal)
         self.pair_adr = -np.ones((n, n), dtype=np.int32)
