@@ -16,6 +16,8 @@ import dataclasses
 import difflib
 import functools
 
+import jax
+
 from mamujoco_tasks import core, navigation
 
 _ROBOT_COUNTS = range(2, 16)
@@ -57,9 +59,15 @@ def resolve(name: str) -> str:
     raise ValueError(f"unknown task name {name!r}{hint} (see registered_tasks())")
 
 
-def make(name: str, backend: str = "native", **overrides) -> core.MultiAgentEnv:
-    """Builds a registered task. `backend` is "native" (MuJoCo C on CPU
-    threads, the default on CPU) or "mjx"."""
+def default_backend() -> str:
+    """The faster backend here: MJX on an accelerator, the C engine on CPU
+    (see benchmarks/RESULTS.md for the measured ratio)."""
+    return "native" if jax.default_backend() == "cpu" else "mjx"
+
+
+def make(name: str, backend: str = "auto", **overrides) -> core.MultiAgentEnv:
+    """Builds a registered task. `backend` is "native" (MuJoCo's C engine on
+    CPU threads), "mjx", or "auto" (`default_backend()`)."""
     name = resolve(name)
     part = TASKS[name]
     env_cls, default_config = part.func, part.args[0]
@@ -73,4 +81,4 @@ def make(name: str, backend: str = "native", **overrides) -> core.MultiAgentEnv:
         cfg = dataclasses.replace(cfg, **merged)
     except TypeError as e:
         raise ValueError(f"bad override for task {name!r}: {e}") from e
-    return env_cls(cfg, backend=backend)
+    return env_cls(cfg, backend=default_backend() if backend == "auto" else backend)
