@@ -18,7 +18,7 @@ import functools
 
 import jax
 
-from mamujoco_tasks import core, navigation
+from mamujoco_tasks import core, coverage, navigation
 
 _ROBOT_COUNTS = range(2, 16)
 
@@ -26,6 +26,13 @@ TASKS = {
     **{
         f"navigation-{n}-v0": functools.partial(navigation.Navigation, navigation.default_config, num_robots=n)
         for n in _ROBOT_COUNTS
+    },
+    **{
+        f"coverage-{n}x{m}-v0": functools.partial(
+            coverage.Coverage, coverage.default_config, num_sensors=n, num_targets=m
+        )
+        for n in range(2, 6)
+        for m in range(1, 11)
     },
 }
 
