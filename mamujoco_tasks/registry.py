@@ -18,7 +18,7 @@ import functools
 
 import jax
 
-from mamujoco_tasks import core, coverage, navigation
+from mamujoco_tasks import core, coverage, foraging, navigation
 
 _ROBOT_COUNTS = range(2, 16)
 
@@ -33,6 +33,10 @@ TASKS = {
         )
         for n in range(2, 6)
         for m in range(1, 11)
+    },
+    **{
+        f"foraging-{n}-v0": functools.partial(foraging.Foraging, foraging.default_config, num_robots=n)
+        for n in _ROBOT_COUNTS
     },
 }
 
