@@ -9,7 +9,9 @@ from __future__ import annotations
 import importlib
 
 # name -> module under algorithms/
-ALGORITHMS = {}
+ALGORITHMS = {
+    "iql": "iql",
+}
 
 
 def get(name: str):

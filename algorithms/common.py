@@ -1,0 +1,268 @@
+"""Driver pieces shared by `train.py`, `eval.py` and the benchmarks, for any
+learner of `algorithms/base.py`:
+
+- `seed_keys`: the init and evaluation keys of each seed;
+- `chunk_runner`: a jitted `lax.scan` of `learner.iterate`, vmapped over seeds;
+- `evaluate`: greedy episodes on fresh env instances, batched with vmap;
+- `bootstrap_ci`: percentile bootstrap interval of a mean;
+- `env_batch_axes` / `shard_runner`: where a runner's env batch axis is, and
+  its placement over a 1-D device mesh;
+- `Checkpointer`: orbax checkpoints of a whole runner plus the loop counter.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import os
+from collections.abc import Callable, Sequence
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import orbax.checkpoint as ocp
+from jax.sharding import Mesh, NamedSharding, PartitionSpec
+
+# -- seeds -----------------------------------------------------------------
+
+
+def seed_keys(seeds: Sequence[int]) -> tuple[jax.Array, jax.Array]:
+    """`([S] init keys, [S] evaluation keys)`; each is a pure function of its seed."""
+    base = jax.vmap(jax.random.key)(jnp.asarray(seeds, jnp.uint32))
+    return jax.vmap(lambda k: jax.random.fold_in(k, 0))(base), jax.vmap(lambda k: jax.random.fold_in(k, 1))(base)
+
+
+# -- training chunks ---------------------------------------------------------
+
+
+def chunk_runner(learner, runner_sharding: Any = None) -> Callable[[Any, int], tuple[Any, dict[str, jax.Array]]]:
+    """`run(runner, length) -> (runner, metrics)`: `length` iterations of
+    `learner.iterate` in one `lax.scan`, vmapped over the leading seed axis of
+    `runner`. Metrics come back as `[S, length]` arrays. `runner_sharding`
+    (a pytree of shardings like the runner) pins the runner's placement
+    across chunks when it is sharded over devices."""
+
+    def one_seed(runner, length):
+        return jax.lax.scan(lambda r, _: learner.iterate(r), runner, None, length=length)
+
+    def run(runner, length):
+        return jax.vmap(one_seed, in_axes=(0, None))(runner, length)
+
+    if runner_sharding is None:
+        return jax.jit(run, static_argnums=1)
+    return jax.jit(run, static_argnums=1, in_shardings=(runner_sharding,), out_shardings=(runner_sharding, None))
+
+
+# -- evaluation --------------------------------------------------------------
+
+
+def evaluate(learner, params: Any, env, key: jax.Array, episodes: int) -> dict[str, jax.Array]:
+    """Greedy episodes of the learner's policy on fresh instances of `env` (the
+    unbatched task), all `episodes` at once (vmap over episodes, `lax.scan`
+    over `episode_length` steps). Pure and jittable; vmap it over seeds.
+
+    Returns `[episodes]` arrays: `"return"`, the reward summed over agents
+    and steps; for each task metric `m`, `"<m>/sum"` (summed over the
+    episode's steps) and `"<m>/final"` (its value on the last step). Steps
+    after an episode terminates (e.g. a physics failure) count nothing.
+    """
+    length = env.config.episode_length
+
+    def episode(k):
+        k_reset, k_init, k_steps = jax.random.split(k, 3)
+        state = env.reset(k_reset)
+        carry = learner.policy_init(params, state, k_init)
+        zeros = jax.tree.map(jnp.zeros_like, state.metrics)
+
+        def step(c, k):
+            state, carry, alive, ret, total, last = c
+            actions, carry = learner.act(params, carry, state, k, True)
+            nxt = env.step(state, actions)
+            ret = ret + jnp.where(alive, nxt.reward.sum(), 0.0)
+            total = jax.tree.map(lambda t, m: t + jnp.where(alive, m, 0.0), total, nxt.metrics)
+            last = jax.tree.map(lambda lv, m: jnp.where(alive, m, lv), last, nxt.metrics)
+            return (nxt, carry, alive & ~nxt.done, ret, total, last), None
+
+        init = (state, carry, jnp.array(True), jnp.zeros(()), zeros, zeros)
+        (_, _, _, ret, total, last), _ = jax.lax.scan(step, init, jax.random.split(k_steps, length))
+        out = {"return": ret}
+        out.update({f"{m}/sum": v for m, v in total.items()})
+        out.update({f"{m}/final": v for m, v in last.items()})
+        return out
+
+    return jax.vmap(episode)(jax.random.split(key, episodes))
+
+
+def greedy_trajectory(learner, params: Any, env, key: jax.Array) -> Any:
+    """One greedy episode as a stacked `State` trajectory `[episode_length + 1]`
+    (the reset state first), e.g. for `mamujoco_tasks.render.render`. Jittable."""
+    k_reset, k_init, k_steps = jax.random.split(key, 3)
+    state = env.reset(k_reset)
+    carry = learner.policy_init(params, state, k_init)
+
+    def step(c, k):
+        state, carry = c
+        actions, carry = learner.act(params, carry, state, k, True)
+        nxt = env.step(state, actions)
+        return (nxt, carry), nxt
+
+    _, states = jax.lax.scan(step, (state, carry), jax.random.split(k_steps, env.config.episode_length))
+    return jax.tree.map(lambda first, rest: jnp.concatenate([first[None], rest]), state, states)
+
+
+def bootstrap_ci(values: Any, seed: int = 0, n: int = 10000, level: float = 0.95) -> tuple[float, float, float]:
+    """`(mean, low, high)`: the sample mean and its percentile-bootstrap
+    interval at `level`, from `n` resamples (with replacement) of `values`."""
+    v = np.asarray(values, dtype=np.float64).ravel()
+    if v.size == 0:
+        raise ValueError("bootstrap_ci: values is empty")
+    if n < 1:
+        raise ValueError(f"bootstrap_ci: n must be >= 1, got {n}")
+    if not 0 < level < 1:
+        raise ValueError(f"bootstrap_ci: level must be in (0, 1), got {level}")
+    rng = np.random.default_rng(seed)
+    means = np.empty(n)
+    block = max(1, 2**22 // v.size)  # resamples per block, to bound memory
+    for i in range(0, n, block):
+        m = min(block, n - i)
+        means[i : i + m] = v[rng.integers(0, v.size, (m, v.size))].mean(axis=1)
+    low, high = np.quantile(means, [(1 - level) / 2, (1 + level) / 2])
+    return float(v.mean()), float(low), float(high)
+
+
+# -- device sharding ---------------------------------------------------------
+
+
+def env_batch_axes(make_learner: Callable, config: Any, env) -> Any:
+    """A pytree like the (unbatched over seeds) runner: for each leaf, the
+    axis that grows with `config.num_envs`, or None. Found by comparing the
+    abstract runners of `num_envs` and `2 num_envs` (no compilation)."""
+
+    def shapes(n):
+        learner = make_learner(dataclasses.replace(config, num_envs=n), env)
+        return jax.eval_shape(learner.init, jax.random.key(0))
+
+    a, b = shapes(config.num_envs), shapes(2 * config.num_envs)
+
+    def axis(x, y):
+        moved = [i for i, (p, q) in enumerate(zip(x.shape, y.shape)) if p != q]
+        if not moved:
+            return None
+        if len(moved) > 1 or y.shape[moved[0]] != 2 * x.shape[moved[0]]:
+            raise ValueError(f"runner leaf of shape {x.shape} does not have one env batch axis")
+        return moved[0]
+
+    return jax.tree.map(axis, a, b)
+
+
+def runner_shardings(axes: Any, mesh: Mesh) -> Any:
+    """NamedShardings for a seed-vmapped runner: each leaf's env batch axis
+    (one past `axes`, for the leading seed axis) split over the mesh's one
+    axis; leaves without an env axis replicated."""
+    (name,) = mesh.axis_names
+
+    def spec(ax):
+        if ax is None:
+            return NamedSharding(mesh, PartitionSpec())
+        return NamedSharding(mesh, PartitionSpec(*([None] * (ax + 1)), name))
+
+    return jax.tree.map(spec, axes, is_leaf=lambda x: x is None)
+
+
+def device_mesh(n: int) -> Mesh:
+    """A 1-D mesh named "envs" over the first `n` devices."""
+    devices = jax.devices()
+    if not 1 <= n <= len(devices):
+        raise ValueError(
+            f"devices: asked for {n}, {len(devices)} available ({devices[0].platform}); on CPU set "
+            f"XLA_FLAGS=--xla_force_host_platform_device_count={n}"
+        )
+    return Mesh(np.array(devices[:n]), ("envs",))
+
+
+# -- checkpoints -------------------------------------------------------------
+
+
+def _is_key(x) -> bool:
+    return jnp.issubdtype(x.dtype, jax.dtypes.prng_key)
+
+
+def _leaf_name(i: int) -> str:
+    return f"{i:05d}"
+
+
+def _to_host(x) -> np.ndarray:
+    return np.asarray(jax.random.key_data(x) if _is_key(x) else x)
+
+
+class Checkpointer:
+    """Orbax checkpoints of a runner pytree (params, optimiser states,
+    replay buffers, env states, keys) and the host loop's iteration counter,
+    under `directory`, indexed by iteration. The runner is stored as its list
+    of leaves (PRNG keys as their raw data) and restored into the structure of
+    a template, so any learner's runner type works."""
+
+    def __init__(self, directory: str, max_to_keep: int | None = 2, create: bool = True):
+        self.directory = os.path.abspath(directory)
+        if not create and not os.path.isdir(self.directory):
+            raise FileNotFoundError(f"no checkpoints under {self.directory}")
+        options = ocp.CheckpointManagerOptions(max_to_keep=max_to_keep, create=create)
+        self.manager = ocp.CheckpointManager(
+            self.directory, options=options, item_handlers=ocp.StandardCheckpointHandler()
+        )
+
+    def latest(self) -> int | None:
+        """The iteration of the newest finished checkpoint, or None."""
+        return self.manager.latest_step()
+
+    def save(self, iteration: int, runner: Any) -> None:
+        # Copies to host now, so the caller may go on using (or donating) the runner.
+        leaves = [_to_host(x) for x in jax.tree.leaves(runner)]
+        # orbax refuses zero-size arrays (e.g. `act` of a scene without
+        # activations); they are rebuilt from the template on restore.
+        item = {
+            "leaves": {_leaf_name(i): x for i, x in enumerate(leaves) if x.size},
+            "iteration": np.asarray(iteration),
+        }
+        self.manager.save(iteration, args=ocp.args.StandardSave(item))
+
+    def restore(self, template: Any, iteration: int | None = None) -> tuple[Any, int]:
+        """`(runner, iteration)` from the checkpoint at `iteration` (default the
+        newest). `template` is a runner or its `jax.eval_shape`."""
+        iteration = self.latest() if iteration is None else iteration
+        if iteration is None:
+            raise FileNotFoundError(f"no checkpoint under {self.directory}")
+        leaves, treedef = jax.tree.flatten(template)
+        abstract = [
+            jax.ShapeDtypeStruct(jax.eval_shape(jax.random.key_data, x).shape, np.uint32)
+            if _is_key(x)
+            else jax.ShapeDtypeStruct(x.shape, x.dtype)
+            for x in leaves
+        ]
+        stored = {_leaf_name(i): a for i, a in enumerate(abstract) if np.prod(a.shape) > 0}
+        saved = set(self.manager.item_metadata(iteration)["leaves"])
+        if saved != set(stored):
+            raise ValueError(
+                f"checkpoint {iteration} under {self.directory} holds {len(saved)} arrays, this runner "
+                f"{len(stored)}: it was written by another algorithm or config"
+            )
+        abstract_item = {"leaves": stored, "iteration": jax.ShapeDtypeStruct((), np.int64)}
+        item = self.manager.restore(iteration, args=ocp.args.StandardRestore(abstract_item))
+        restored = []
+        for i, (x, a) in enumerate(zip(leaves, abstract)):
+            y = item["leaves"].get(_leaf_name(i), np.zeros(a.shape, a.dtype))
+            restored.append(jax.random.wrap_key_data(jnp.asarray(y)) if _is_key(x) else jnp.asarray(y))
+        return jax.tree.unflatten(treedef, restored), int(item["iteration"])
+
+    def wait(self) -> None:
+        self.manager.wait_until_finished()
+
+    def close(self) -> None:
+        self.manager.wait_until_finished()
+        self.manager.close()
+
+
+def seed_slice(tree: Any, i: int) -> Any:
+    """Seed `i` of a seed-vmapped pytree."""
+    return jax.tree.map(functools.partial(lambda x, i: x[i], i=i), tree)

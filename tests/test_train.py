@@ -1,0 +1,387 @@
+"""The training driver (train.py, eval.py, algorithms/common.py) and IQL.
+
+The runs here use navigation-2 on the native backend with 2 envs and a tiny
+network; `train` caches env, learner and jitted functions per config, so the
+runs of one config share one compilation.
+"""
+
+from __future__ import annotations
+
+import csv
+import dataclasses
+import json
+import os
+import subprocess
+import sys
+import types
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import algorithms
+import eval as eval_script
+import train
+from algorithms import common, iql
+from mamujoco_tasks import make
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+
+TINY_ALGO = iql.Config(
+    num_envs=2, hidden=(8,), batch_size=8, buffer_size=64, learning_starts=4, target_update_interval=8
+)
+
+
+def tiny_cfg(runs_dir, name, **kw) -> train.TrainConfig:
+    """Two chunks of 10 iterations (2 envs: 20 env steps each), evaluated and
+    checkpointed after each chunk."""
+    base = dict(
+        task="navigation-2",
+        algo="iql",
+        seed=3,
+        total_steps=40,
+        backend="native",
+        eval_every=20,
+        eval_episodes=2,
+        checkpoint_every=20,
+        log_every=20,
+        runs_dir=str(runs_dir),
+        run_name=name,
+        progress=False,
+    )
+    base.update(kw)
+    return train.TrainConfig(**base)
+
+
+@pytest.fixture(scope="module")
+def env():
+    return make("navigation-2", backend="native")
+
+
+def leaves_equal(a, b) -> bool:
+    def raw(x):
+        return np.asarray(jax.random.key_data(x) if jnp.issubdtype(x.dtype, jax.dtypes.prng_key) else x)
+
+    la, lb = jax.tree.leaves(a), jax.tree.leaves(b)
+    return len(la) == len(lb) and all(np.array_equal(raw(x), raw(y)) for x, y in zip(la, lb))
+
+
+# -- IQL losses on hand-worked values ------------------------------------------
+
+Q_ONLINE = jnp.array([[1.0, 3.0, 2.0, 0.0, 0.0], [0.0, 0.0, 0.0, 5.0, 1.0]])  # [A=2, n=5]
+Q_TARGET = jnp.array([[0.5, 0.2, 4.0, 0.0, 0.0], [1.0, 1.0, 1.0, -2.0, 3.0]])
+
+
+def test_double_q_targets_hand_worked():
+    reward = jnp.array([[1.0, 0.5]])
+    y = iql.double_q_targets(reward, jnp.array([False]), Q_ONLINE[None], Q_TARGET[None], 0.9)
+    # agent 0: online argmax is action 1, target net values it 0.2: 1 + 0.9 * 0.2 = 1.18
+    #          (plain max over the target net would give 1 + 0.9 * 4 = 4.6)
+    # agent 1: online argmax is action 3, valued -2: 0.5 + 0.9 * -2 = -1.3
+    np.testing.assert_allclose(y, [[1.18, -1.3]], rtol=1e-6)
+    y = iql.double_q_targets(reward, jnp.array([True]), Q_ONLINE[None], Q_TARGET[None], 0.9)
+    np.testing.assert_allclose(y, [[1.0, 0.5]])  # terminated: no bootstrap
+
+
+def test_td_loss_hand_worked():
+    # Q does not depend on the observation here: q_fn returns the table for every state.
+    def q_fn(params, obs):
+        return jnp.broadcast_to(params, obs.shape[:-1] + (5,))
+
+    batch = iql.Transition(
+        obs=jnp.zeros((1, 2, 3)),
+        action=jnp.array([[2, 4]]),
+        reward=jnp.array([[1.0, 0.5]]),
+        next_obs=jnp.zeros((1, 2, 3)),
+        terminated=jnp.array([False]),
+    )
+    (loss, aux), grad = jax.value_and_grad(lambda p: iql.td_loss(q_fn, p, Q_TARGET, batch, 0.9), has_aux=True)(Q_ONLINE)
+    # agent 0: Q(s, 2) = 2, target 1.18, td 0.82; agent 1: Q(s, 4) = 1, target -1.3, td 2.3
+    np.testing.assert_allclose(loss, (0.82**2 + 2.3**2) / 2, rtol=1e-5)  # 2.9812
+    np.testing.assert_allclose(aux["train/td_abs"], (0.82 + 2.3) / 2, rtol=1e-5)  # 1.56
+    np.testing.assert_allclose(aux["train/q_mean"], 1.5)
+    # d loss / d Q(s, a_taken) = 2 td / 2 agents; the target (incl. its online argmax) is not differentiated
+    expected = np.zeros((2, 5))
+    expected[0, 2], expected[1, 4] = 0.82, 2.3
+    np.testing.assert_allclose(grad, expected, rtol=1e-5, atol=1e-7)
+
+
+def test_agent_ids_and_epsilon_schedule(env):
+    obs = jnp.arange(6.0).reshape(2, 3)
+    np.testing.assert_array_equal(iql.with_agent_ids(obs), [[0, 1, 2, 1, 0], [3, 4, 5, 0, 1]])
+    learner = iql.make_learner(iql.Config(num_envs=10, epsilon_decay_steps=1000, epsilon_end=0.05), env)
+    # 50 iterations of 10 envs = 500 of 1000 decay steps: halfway from 1.0 to 0.05 = 0.525
+    np.testing.assert_allclose(learner.epsilon(jnp.array(50)), 0.525, rtol=1e-6)
+    np.testing.assert_allclose(learner.epsilon(jnp.array(500)), 0.05, rtol=1e-6)  # clipped after decay
+
+
+@pytest.mark.parametrize(
+    "override, field",
+    [
+        ({"batch_size": 128, "buffer_size": 64}, "batch_size"),
+        ({"num_envs": 0}, "num_envs"),
+        ({"buffer_size": -1}, "buffer_size"),
+        ({"hidden": (8, 0)}, "hidden"),
+        ({"gamma": 1.5}, "gamma"),
+        ({"learning_starts": -1}, "learning_starts"),
+    ],
+)
+def test_iql_config_errors(env, override, field):
+    with pytest.raises(ValueError, match=field):
+        iql.make_learner(dataclasses.replace(iql.Config(), **override), env)
+
+
+def test_iql_smoke_losses_finite_and_params_change(env):
+    learner = iql.make_learner(TINY_ALGO, env)
+    runner = jax.jit(learner.init)(jax.random.key(0))
+    step = jax.jit(lambda r: jax.lax.scan(lambda r, _: learner.iterate(r), r, None, length=6))
+    after, metrics = step(runner)
+    assert int(after.iteration) == 6 and int(after.buffer.size) == 12  # 6 iterations of 2 envs
+    assert np.all(np.isfinite(np.asarray(metrics["train/loss"])))
+    assert float(metrics["train/loss"][-1]) > 0  # learning started (after 4 env steps)
+    assert not leaves_equal(runner.params, after.params)
+    assert int(after.env_state.step_count[0]) == 6
+
+
+# -- bootstrap ---------------------------------------------------------------
+
+
+def test_bootstrap_ci_known_data():
+    # The mean of 4 draws from [0, 0, 0, 1] is k / 4, k ~ Binomial(4, 1/4):
+    # P(k <= 0) = 0.316 > 0.025, so the 2.5% point is 0; P(k <= 2) = 0.949 < 0.975 <= P(k <= 3) = 0.996,
+    # so the 97.5% point is 3 / 4.
+    assert common.bootstrap_ci([0, 0, 0, 1], seed=0) == (0.25, 0.0, 0.75)
+    assert common.bootstrap_ci([2.5] * 7, seed=1) == (2.5, 2.5, 2.5)
+    # Normal data: the interval is close to mean +- 1.96 sd / sqrt(n) (0.196 here), and covers the mean.
+    x = np.random.default_rng(0).normal(3.0, 1.0, 400)
+    mean, lo, hi = common.bootstrap_ci(x, seed=0)
+    half = 1.96 * x.std() / np.sqrt(len(x))
+    assert lo < mean < hi
+    np.testing.assert_allclose([lo, hi], [mean - half, mean + half], atol=0.02)
+    with pytest.raises(ValueError, match="empty"):
+        common.bootstrap_ci([])
+
+
+# -- config errors -------------------------------------------------------------
+
+
+@pytest.mark.parametrize(
+    "override, message",
+    [
+        ({"algo": "no-such-algo"}, "unknown algo"),
+        ({"task": "navigaton-2"}, "unknown task name"),
+        ({"total_steps": -5}, "total_steps"),
+        ({"num_envs": -2}, "num_envs"),
+        ({"eval_episodes": 0}, "eval_episodes"),
+        ({"log_every": 0}, "log_every"),
+        ({"num_envs": 3, "devices": 2}, "divisible by devices"),
+        ({"devices": 64}, "devices"),
+        ({"seeds": (1, 1)}, "distinct"),
+    ],
+)
+def test_train_config_errors(tmp_path, override, message):
+    with pytest.raises(ValueError, match=message):
+        train.setup(tiny_cfg(tmp_path, "bad", **override), TINY_ALGO)
+    assert not os.path.exists(tmp_path / "bad")  # failed before making the run directory
+
+
+def test_task_algo_mismatch_fails_before_the_run(tmp_path, monkeypatch):
+    # An algorithm whose make_learner rejects the task (as hmaac does for a task
+    # without the sub-task API) stops setup before anything is written.
+    def make_learner(config, env):
+        raise ValueError("needs the sub-task API (env.num_subtasks); navigation-2 lacks it")
+
+    fake = types.SimpleNamespace(Config=iql.Config, make_learner=make_learner)
+    monkeypatch.setitem(algorithms.ALGORITHMS, "needs-subtasks", "iql")
+    real_get = algorithms.get
+    monkeypatch.setattr(algorithms, "get", lambda name: fake if name == "needs-subtasks" else real_get(name))
+    with pytest.raises(ValueError, match="sub-task API"):
+        train.setup(tiny_cfg(tmp_path, "mismatch", algo="needs-subtasks"), TINY_ALGO)
+    assert not os.path.exists(tmp_path / "mismatch")
+
+
+def test_hmaac_rejects_tasks_without_subtasks(tmp_path):
+    if "hmaac" not in algorithms.ALGORITHMS:
+        pytest.skip("hmaac is not registered")
+    from mamujoco_tasks import registry
+
+    plain = [t for t in registry.registered_tasks() if not hasattr(make(t), "num_subtasks")]
+    if not plain:
+        pytest.skip("every registered task has the sub-task API")
+    with pytest.raises(ValueError):
+        train.setup(tiny_cfg(tmp_path, "h", algo="hmaac", task=plain[0]))
+
+
+def test_cli_reports_bad_config(capsys):
+    with pytest.raises(SystemExit) as e:
+        train.cli(["--algo", "no-such-algo"])
+    assert e.value.code == 2
+    assert "unknown algo 'no-such-algo'" in capsys.readouterr().err
+
+
+def test_cli_help_lists_algorithm_hyperparameters(capsys):
+    with pytest.raises(SystemExit):
+        train.cli(["--algo", "iql", "--help"])
+    out = capsys.readouterr().out
+    for field in dataclasses.fields(iql.Config):
+        assert f"--algo-config.{field.name.replace('_', '-')}" in out
+    assert "Adam learning rate (paper: 1e-4)" in out and "--total-steps" in out
+
+
+def test_cli_parses_both_configs():
+    cfg, algo_cfg = train.parse(["--task", "navigation-2", "--seeds", "1", "2", "--algo-config.lr", "3e-4"])
+    assert cfg.task == "navigation-2" and cfg.seeds == (1, 2) and train.run_seeds(cfg) == (1, 2)
+    assert algo_cfg == dataclasses.replace(iql.Config(), lr=3e-4)
+
+
+def test_chunk_boundaries_depend_only_on_the_counter():
+    s = train.Schedule(steps_per_iteration=4, total_iterations=25, iterations_per_chunk=10)
+    assert [s.chunk_end(i) for i in (0, 3, 10, 17, 20)] == [10, 10, 20, 20, 25]
+
+
+# -- whole runs ----------------------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def uninterrupted(tmp_path_factory):
+    runs = tmp_path_factory.mktemp("runs")
+    return train.main(tiny_cfg(runs, "whole"), TINY_ALGO)
+
+
+def test_run_writes_csv_tensorboard_config_and_checkpoints(uninterrupted):
+    d = uninterrupted.run_dir
+    with open(os.path.join(d, "config.json")) as f:
+        saved = json.load(f)
+    assert saved["train"]["task"] == "navigation-2" and saved["train"]["backend"] == "native"
+    assert saved["algo_config"] == json.loads(json.dumps(dataclasses.asdict(TINY_ALGO)))
+    cfg, algo_cfg = train.load_config(d)
+    assert algo_cfg == TINY_ALGO and cfg.total_steps == 40 and cfg.run_name == "whole"
+    with open(os.path.join(d, "train.csv")) as f:
+        rows = list(csv.DictReader(f))
+    assert [int(r["step"]) for r in rows] == [20, 40]
+    assert {"seed", "train/episode_return", "train/loss", "train/epsilon"} <= set(rows[0])
+    with open(os.path.join(d, "eval.csv")) as f:
+        rows = list(csv.DictReader(f))
+    assert [int(r["step"]) for r in rows] == [20, 40]
+    assert {"eval/return", "eval/landmarks_occupied/final", "eval/collisions/sum"} <= set(rows[0])
+    assert any(name.startswith("events.out.tfevents") for name in os.listdir(d))
+    assert common.Checkpointer(os.path.join(d, "checkpoints"), create=False).latest() == 20  # iterations
+    assert uninterrupted.iteration == 20
+    assert uninterrupted.eval["eval/return"].shape == (1,)
+
+
+def test_resume_after_a_kill_gives_the_same_run(uninterrupted, tmp_path, monkeypatch):
+    # Kill the run while it saves its second checkpoint: chunk 2 was logged but not
+    # saved. The resumed run must redo chunk 2 and end exactly as the whole run.
+    saves = []
+    real_save = common.Checkpointer.save
+
+    def save_then_die(self, iteration, runner):
+        if saves:
+            raise KeyboardInterrupt("killed")
+        saves.append(iteration)
+        real_save(self, iteration, runner)
+
+    monkeypatch.setattr(common.Checkpointer, "save", save_then_die)
+    with pytest.raises(KeyboardInterrupt):
+        train.main(tiny_cfg(tmp_path, "killed"), TINY_ALGO)
+    monkeypatch.setattr(common.Checkpointer, "save", real_save)
+    run_dir = str(tmp_path / "killed")
+    assert saves == [10]
+    resumed = train.main(train.TrainConfig(resume=run_dir, progress=False))
+    assert resumed.iteration == uninterrupted.iteration == 20
+    assert leaves_equal(resumed.runner, uninterrupted.runner)  # params, optimiser, buffer, env states, keys
+    for name in ("train.csv", "eval.csv"):
+        with open(os.path.join(run_dir, name)) as a, open(os.path.join(uninterrupted.run_dir, name)) as b:
+            assert a.read() == b.read()
+
+
+def test_resume_rejects_changed_settings(uninterrupted):
+    with pytest.raises(ValueError, match="task"):
+        train.setup(train.TrainConfig(resume=uninterrupted.run_dir, task="navigation-3"))
+    with pytest.raises(ValueError, match="not a run directory"):
+        train.setup(train.TrainConfig(resume="/nonexistent/run"))
+
+
+def test_eval_script_prints_bootstrap_interval(uninterrupted, tmp_path, capsys):
+    video = tmp_path / "episode.mp4"
+    out = eval_script.main(
+        eval_script.EvalConfig(checkpoint=uninterrupted.run_dir, episodes=8, video=str(video), width=64, height=48)
+    )
+    text = capsys.readouterr().out
+    assert "95% bootstrap CI over episodes" in text and "landmarks_occupied/final" in text
+    assert out["return"].shape == (1, 8) and np.all(np.isfinite(out["return"]))
+    mean, lo, hi = common.bootstrap_ci(out["return"][0], seed=0)
+    assert f"{mean:.2f}" in text and f"[{lo:.2f}, {hi:.2f}]" in text
+    import imageio.v2 as imageio
+
+    reader = imageio.get_reader(video)
+    assert reader.count_frames() == 101  # the reset state and 100 steps
+    assert reader.get_data(50).std() > 0  # not a blank frame
+
+
+@pytest.mark.slow
+def test_sharded_run_matches_one_device(uninterrupted, tmp_path):
+    # Two CPU devices need XLA_FLAGS before JAX starts: a subprocess.
+    cmd = [sys.executable, "train.py", "--task", "navigation-2", "--algo", "iql", "--seed", "3", "--total-steps", "40"]
+    cmd += ["--backend", "native", "--eval-every", "20", "--eval-episodes", "2", "--checkpoint-every", "20"]
+    cmd += ["--log-every", "20", "--runs-dir", str(tmp_path), "--run-name", "sharded", "--devices", "2"]
+    cmd += ["--no-progress", "--algo-config.num-envs", "2", "--algo-config.hidden", "8"]
+    cmd += ["--algo-config.batch-size", "8", "--algo-config.buffer-size", "64", "--algo-config.learning-starts", "4"]
+    cmd += ["--algo-config.target-update-interval", "8"]
+    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2")
+    proc = subprocess.run(cmd, cwd=ROOT, env=env, capture_output=True, text=True, timeout=600)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    assert "sharded over 2 devices" in proc.stdout
+    with open(tmp_path / "sharded" / "train.csv") as a, open(os.path.join(uninterrupted.run_dir, "train.csv")) as b:
+        sharded, single = list(csv.DictReader(a)), list(csv.DictReader(b))
+    for r, s in zip(sharded, single, strict=True):
+        np.testing.assert_allclose([float(v) for v in r.values()], [float(v) for v in s.values()], rtol=1e-4, atol=1e-5)
+
+
+# -- IQL learns ------------------------------------------------------------------
+
+
+class RandomPolicy:
+    """Uniform random actions through the Learner's policy interface."""
+
+    def __init__(self, num_agents, num_actions):
+        self.shape, self.n = (num_agents,), num_actions
+
+    def policy_init(self, params, env_state, key):
+        return {}
+
+    def act(self, params, carry, env_state, key, greedy):
+        return jax.random.randint(key, self.shape, 0, self.n, dtype=jnp.int32), carry
+
+
+@pytest.mark.slow
+def test_iql_learns_navigation_2(tmp_path):
+    # Seed 0, fixed before looking at results. Budget 50k env steps (16 envs),
+    # lr 1e-3 and epsilon annealed over 20k steps (faster than the paper's lr 1e-4
+    # to fit the budget). Pass: greedy return, summed over agents and averaged over
+    # 64 episodes, at least 50 above a uniform random policy on the same 64 episodes
+    # (random is about -450; a dev run on seed 100 reached -340 after 50k steps).
+    cfg = train.TrainConfig(
+        task="navigation-2",
+        algo="iql",
+        seed=0,
+        total_steps=50_000,
+        backend="native",
+        eval_every=0,
+        eval_episodes=64,
+        checkpoint_every=0,
+        log_every=10_000,
+        runs_dir=str(tmp_path),
+        run_name="learn",
+        progress=False,
+    )
+    algo_cfg = iql.Config(num_envs=16, lr=1e-3, epsilon_decay_steps=20_000)
+    result = train.main(cfg, algo_cfg)
+    learned = float(result.eval["eval/return"][0])
+    env = result.learner.env
+    key = jax.random.fold_in(common.seed_keys([0])[1][0], result.iteration)  # the evaluation's own episodes
+    rand = jax.jit(lambda k: common.evaluate(RandomPolicy(env.num_agents, env.action_size), None, env, k, 64))(key)
+    random_return = float(jnp.mean(rand["return"]))
+    assert learned > random_return + 50, (learned, random_return)
