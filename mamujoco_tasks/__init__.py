@@ -5,8 +5,11 @@ state = env.reset(jax.random.key(0))
 state = env.step(state, actions)   # actions: int32 [env.num_agents]
 """
 
-from mamujoco_tasks import _gl  # noqa: F401  (picks MUJOCO_GL before mujoco is imported)
+from mamujoco_tasks import (
+    _gl,  # noqa: F401  (picks MUJOCO_GL before mujoco is imported)
+    wrappers,
+)
 from mamujoco_tasks.core import MultiAgentEnv, State
 from mamujoco_tasks.registry import make, registered_tasks
 
-__all__ = ["MultiAgentEnv", "State", "make", "registered_tasks"]
+__all__ = ["MultiAgentEnv", "State", "make", "registered_tasks", "wrappers"]
