@@ -11,6 +11,7 @@ import importlib
 # name -> module under algorithms/
 ALGORITHMS = {
     "iql": "iql",
+    "hmaac": "hmaac",
 }
 
 

@@ -1,0 +1,226 @@
+"""HMaAC: the losses on hand-worked values, the masked replay write, the
+sub-task hand-back rule, config validation, a smoke run, and (slow) a
+learning run on navigation-2 against a random policy."""
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from algorithms import common, hmaac, replay
+from mamujoco_tasks import registry
+
+LN2 = np.log(2.0)  # 0.693147
+H_1 = -(0.75 * np.log(0.75) + 0.25 * np.log(0.25))  # entropy of (0.75, 0.25): 0.562335
+
+
+def _two_agents():
+    """B=1, A=2, S=2: agent 0 plays (0.5, 0.5), agent 1 (0.75, 0.25); min of the twins [[1, 1], [3, -1]]."""
+    log_probs = jnp.log(jnp.array([[[0.5, 0.5], [0.75, 0.25]]]))
+    q1 = jnp.array([[[1.0, 2.0], [3.0, 0.0]]])
+    q2 = jnp.array([[[2.0, 1.0], [4.0, -1.0]]])
+    return log_probs, q1, q2
+
+
+def test_soft_target_eq5():
+    log_probs, q1, q2 = _two_agents()
+    rep = lambda x: jnp.concatenate([x] * 3)
+    y = hmaac.soft_target(
+        reward=jnp.array([1.0, -2.0, 0.0]),
+        discount=jnp.array([0.9, 0.9, 0.5]),
+        terminated=jnp.array([0.0, 1.0, 0.0]),
+        next_log_probs=rep(log_probs),
+        next_q1=rep(q1),
+        next_q2=rep(q2),
+        alpha=0.5,
+        next_due=jnp.array([[True, True], [True, True], [True, False]]),
+        next_subtask=jnp.array([[0, 0], [0, 0], [0, 1]]),
+    )
+    # Row 0, both agents pick anew: E_pi min Q = 0.5*1 + 0.5*1 = 1 and 0.75*3 + 0.25*(-1) = 2;
+    # alpha * (H_0 + H_1) = 0.5 * (0.693147 + 0.562335) = 0.627741;
+    # y = 1 + 0.9 * (1 + 0.627741) = 2.464967 and 1 + 0.9 * (2 + 0.627741) = 3.364967.
+    np.testing.assert_allclose(y[0], [2.464967, 3.364967], atol=1e-5)
+    # Row 1, terminated: y = r = -2 for both agents.
+    np.testing.assert_allclose(y[1], [-2.0, -2.0], atol=1e-6)
+    # Row 2, agent 1 holds sub-task 1 (min Q = -1, no entropy of its own); alpha H_0 = 0.346574;
+    # y = 0 + 0.5 * (1 + 0.346574) = 0.673287 and 0.5 * (-1 + 0.346574) = -0.326713.
+    np.testing.assert_allclose(y[2], [0.673287, -0.326713], atol=1e-5)
+    assert abs(0.5 * (LN2 + H_1) - 0.627741) < 1e-6
+
+
+def test_twin_critic_loss_eq6():
+    # mean((1-1)^2, (2-3)^2) = 0.5 plus mean((0-1)^2, (4-3)^2) = 1: 1.5
+    loss = hmaac.twin_critic_loss(jnp.array([1.0, 2.0]), jnp.array([0.0, 4.0]), jnp.array([1.0, 3.0]))
+    np.testing.assert_allclose(loss, 1.5, atol=1e-6)
+
+
+def test_high_actor_loss_eq7():
+    log_probs, q1, q2 = _two_agents()
+    loss = hmaac.high_actor_loss(log_probs, q1, q2, 0.5)
+    # agent 0: 2 * 0.5 * (0.5 ln 0.5 - 1) = -1.346574
+    # agent 1: 0.75 (0.5 ln 0.75 - 3) + 0.25 (0.5 ln 0.25 + 1) = -2.357881 + 0.076713 = -2.281168
+    # mean over agents: -1.813871
+    np.testing.assert_allclose(loss, -1.813871, atol=1e-5)
+    # The critics are constants of the actor loss.
+    g = jax.grad(lambda q: hmaac.high_actor_loss(log_probs, q, q2, 0.5))(q1)
+    np.testing.assert_array_equal(g, 0.0)
+
+
+def test_alpha_loss_gradient():
+    log_probs, _, _ = _two_agents()
+    # d/dlog_alpha = mean H - target = (0.693147 + 0.562335) / 2 - 0.5 = 0.127741: alpha falls.
+    g = jax.grad(hmaac.alpha_loss)(jnp.zeros(()), log_probs, 0.5)
+    np.testing.assert_allclose(g, 0.127741, atol=1e-5)
+
+
+def test_maddpg_target_eq3():
+    y = hmaac.maddpg_target(
+        reward=jnp.array([[1.0, -1.0], [0.5, 0.0]]),
+        terminated=jnp.array([0.0, 1.0]),
+        next_q=jnp.array([[2.0, 4.0], [10.0, 10.0]]),
+        gamma=0.9,
+    )
+    # [1 + 0.9*2, -1 + 0.9*4] = [2.8, 2.6]; terminated row: the rewards [0.5, 0]
+    np.testing.assert_allclose(y, [[2.8, 2.6], [0.5, 0.0]], atol=1e-6)
+
+
+def test_expected_pg_loss():
+    # logits (0, ln 3): pi = (0.25, 0.75); -E_pi Q = -(0.25*4 + 0.75*0) = -1;
+    # entropy 0.562335, coef 0.1: loss = -1 - 0.0562335 = -1.0562335
+    loss = hmaac.expected_pg_loss(jnp.array([[[0.0, np.log(3.0)]]]), jnp.array([[[4.0, 0.0]]]), 0.1)
+    np.testing.assert_allclose(loss, -1.0562335, atol=1e-5)
+
+
+def test_add_masked_writes_only_masked_rows():
+    buf = replay.init(jnp.zeros(()), 4)
+    buf = hmaac._add_masked(buf, jnp.array([10.0, 11.0, 12.0]), jnp.array([True, False, True]))
+    np.testing.assert_array_equal(buf.data, [10, 12, 0, 0])
+    assert int(buf.pos) == 2 and int(buf.size) == 2
+    buf = hmaac._add_masked(buf, jnp.array([20.0, 21.0, 22.0]), jnp.array([True, True, True]))
+    np.testing.assert_array_equal(buf.data, [22, 12, 20, 21])  # wraps around
+    assert int(buf.pos) == 1 and int(buf.size) == 4
+
+
+@pytest.fixture(scope="module")
+def env():
+    return registry.make("navigation-2", backend="native", episode_length=8)
+
+
+def test_due_rule(env):
+    learner = hmaac.make_learner(hmaac.Config(high_level_period=3, smdp=True), env)
+    state = env.reset(jax.random.key(0))
+    # Put landmark 0 under robot 0, so robot 0's sub-task 0 is done and robot 1's is not.
+    pos = learner.env.team.pos(state.physics)
+    state = state.replace(task=state.task.replace(landmarks=state.task.landmarks.at[0].set(pos[0])))
+    carry = hmaac.PolicyCarry(subtask=jnp.array([0, 0]), age=jnp.array([1, 1]))
+    assert learner._due(state, carry).tolist() == [True, True]  # a new episode: everyone picks
+    mid = state.replace(step_count=jnp.array(5))
+    assert learner._due(mid, carry).tolist() == [True, False]  # SMDP: robot 0 is on its landmark
+    assert learner._due(mid, carry._replace(age=jnp.array([0, 3]))).tolist() == [False, True]  # period over
+    fixed = hmaac.make_learner(hmaac.Config(high_level_period=3), env)
+    assert fixed._due(mid, carry).tolist() == [False, False]  # without smdp only the period counts
+
+
+class _NoSubtasks:
+    num_agents, action_size, observation_size = 2, 5, 4
+
+
+@pytest.mark.parametrize(
+    "overrides, field",
+    [
+        (dict(num_envs=0), "num_envs"),
+        (dict(high_level_period=0), "high_level_period"),
+        (dict(batch_size=20000), "batch_size"),
+        (dict(buffer_size=64, num_envs=16, rollout_steps=10, batch_size=32), "buffer_size"),
+        (dict(gamma=1.5), "gamma"),
+        (dict(lr=0.0), "lr"),
+        (dict(tau=0.0), "tau"),
+        (dict(hidden=()), "hidden"),
+        (dict(target_entropy_scale=1.0), "target_entropy_scale"),
+    ],
+)
+def test_make_learner_rejects_bad_config(env, overrides, field):
+    with pytest.raises(ValueError, match=field):
+        hmaac.make_learner(dataclasses.replace(hmaac.Config(), **overrides), env)
+
+
+def test_make_learner_needs_subtask_api():
+    with pytest.raises(ValueError, match="sub-task API"):
+        hmaac.make_learner(hmaac.Config(), _NoSubtasks())
+
+
+def test_smoke_losses_finite_and_params_change(env):
+    # c = 2 and 8-step episodes: each env makes a decision at steps 0, 2, 4, 6 of every episode.
+    cfg = hmaac.Config(num_envs=4, rollout_steps=5, high_level_period=2, batch_size=16, buffer_size=200, lr=1e-3)
+    learner = hmaac.make_learner(cfg, env)
+    assert learner.steps_per_iteration == 20
+    runner0 = jax.jit(learner.init)(jax.random.key(0))
+    iterate = jax.jit(learner.iterate)
+    runner = runner0
+    for _ in range(4):
+        runner, metrics = iterate(runner)
+    for k, v in metrics.items():
+        assert np.isfinite(v), k
+    for k in ("train/episode_return", "train/high_critic_loss", "train/high_actor_loss", "train/low_critic_loss"):
+        assert k in metrics
+    for name in ("high_actor", "high_critic", "high_critic_target", "log_alpha", "low_actor", "low_critic"):
+        before, after = getattr(runner0.params, name), getattr(runner.params, name)
+        moved = max(float(jnp.abs(a - b).max()) for a, b in zip(jax.tree.leaves(after), jax.tree.leaves(before)))
+        assert moved > 0, name
+    # 4 iterations x 5 steps x 4 envs / c = 40 decisions, all of length 2, none terminated
+    # (truncations bootstrap), and everyone picks anew at the next decision.
+    hb = runner.high_buffer
+    assert int(hb.size) == 40
+    np.testing.assert_allclose(hb.data.discount[:40], cfg.gamma**2, rtol=1e-6)
+    assert not hb.data.terminated[:40].any()
+    assert hb.data.next_due[:40].all()
+    # 8-step episodes ended twice per env: the intrinsic reward of those steps is computed
+    # on the pre-reset state (a post-reset one would jump by up to 10 per metre moved).
+    lb = runner.low_buffer
+    assert int(lb.size) == 80
+    assert float(jnp.abs(lb.data.reward[:80]).max()) < 1.5
+    # The policy runs the hierarchy: sub-tasks are valid and held between decisions.
+    params = learner.policy_params(runner)
+    state = env.reset(jax.random.key(3))
+    carry = learner.policy_init(params, state, jax.random.key(4))
+    actions, carry = learner.act(params, carry, state, jax.random.key(5), True)
+    assert actions.shape == (2,) and actions.dtype == jnp.int32
+    assert carry.age.tolist() == [1, 1] and set(carry.subtask.tolist()) <= {0, 1}
+
+
+class _Random:
+    """Uniform random drive actions, evaluated through the same `common.evaluate`."""
+
+    def __init__(self, env):
+        self.env = env
+
+    def policy_init(self, params, env_state, key):
+        return {}
+
+    def act(self, params, carry, env_state, key, greedy):
+        return jax.random.randint(key, (self.env.num_agents,), 0, self.env.action_size), carry
+
+
+@pytest.mark.slow
+def test_learns_navigation_2():
+    """Budget: 2000 iterations x 16 envs x 5 steps = 160k env steps (about 2-3 minutes on 2
+    cores). Margin: the greedy hierarchy's mean return over 32 fresh episodes beats a uniform
+    random policy on the same episodes by 100 (random about -420, the oracle "drive to landmark i"
+    about -160). Seed 1, fixed before the first run."""
+    env = registry.make("navigation-2", backend="native")
+    cfg = hmaac.Config(num_envs=16, rollout_steps=5, lr=3e-3, tau=0.05, batch_size=128)
+    learner = hmaac.make_learner(cfg, env)
+    init_keys, eval_keys = common.seed_keys([1])
+    runner = jax.jit(jax.vmap(learner.init))(init_keys)
+    run = common.chunk_runner(learner)
+    for _ in range(4):
+        runner, metrics = run(runner, 500)
+    assert np.all(np.isfinite(metrics["train/low_critic_loss"]))
+    params = jax.tree.map(lambda x: x[0], learner.policy_params(runner))
+    key = eval_keys[0]
+    trained = jax.jit(lambda p: common.evaluate(learner, p, env, key, 32))(params)["return"].mean()
+    random = jax.jit(lambda: common.evaluate(_Random(env), None, env, key, 32))()["return"].mean()
+    print(f"HMaAC greedy return {float(trained):.1f}, random {float(random):.1f}")
+    assert trained > random + 100.0, (float(trained), float(random))
