@@ -27,7 +27,11 @@ DRIVE_ACTIONS = np.array(
     ],
     dtype=np.float32,
 )
-REST_HEIGHT = 0.045  # chassis centre above the floor when standing on its wheels
+# Chassis centre above the floor when resting on its wheels (settled, with the
+# contacts' 0.4 mm soft penetration). Placing robots at the touching height
+# (0.045) started each contact at dist 0, where float32 rounding decided per
+# backend whether it pushed in the first substep.
+REST_HEIGHT = 0.0446
 
 
 @dataclasses.dataclass(frozen=True)
