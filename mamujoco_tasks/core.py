@@ -10,6 +10,7 @@ failure handling, the time limit and input checks.
 from __future__ import annotations
 
 import dataclasses
+import functools
 from typing import Any
 
 import jax
@@ -60,6 +61,11 @@ def n_substeps(cfg: BaseConfig) -> int:
     if n < 1 or abs(n - round(n)) > 1e-6:
         raise ValueError(f"ctrl_dt ({cfg.ctrl_dt}) must be a whole multiple of scene.sim_dt ({cfg.scene.sim_dt})")
     return int(round(n))
+
+
+def _checked_actions(actions, num_actions):
+    _raise_bad_actions(actions, num_actions)
+    return np.asarray(actions)
 
 
 def _raise_bad_actions(actions, num_actions):
@@ -207,7 +213,16 @@ class MultiAgentEnv:
             raise ValueError(f"actions: expected int32 or float32, got dtype {actions.dtype}")
         if isinstance(actions, jax.core.Tracer):
             if self.config.check_actions:
-                jax.debug.callback(_raise_bad_actions, actions, self.action_size)
+                # One host check per (batched) step: jax.debug.callback would be
+                # unrolled into one call per env under vmap (half the native
+                # throughput at batch 64, benchmarks/RESULTS.md). Returning the
+                # actions keeps the check in the graph.
+                actions = jax.pure_callback(
+                    functools.partial(_checked_actions, num_actions=self.action_size),
+                    jax.ShapeDtypeStruct(actions.shape, actions.dtype),
+                    actions,
+                    vmap_method="broadcast_all",
+                )
         else:
             _raise_bad_actions(actions, self.action_size)
         return jnp.asarray(actions)
