@@ -85,7 +85,7 @@ def run(cfg: EvalConfig, train_cfg, module, learner, env, runner, iteration) -> 
     seeds = train.run_seeds(train_cfg)
     params = learner.policy_params(runner)
     keys = jax.random.split(jax.random.key(cfg.seed), len(seeds))
-    evaluate = train.compiled(learner, module.make_learner, 1, cfg.episodes)[3]
+    evaluate = train.compiled(learner, module.make_learner, env, 1, cfg.episodes)[3]
     out = {k: np.asarray(v) for k, v in evaluate(params, keys).items()}
 
     step = iteration * learner.steps_per_iteration

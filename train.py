@@ -346,16 +346,16 @@ def _env_and_learner(task: str, backend: str, algo: str, algo_cfg: Any):
 
 
 @functools.lru_cache(maxsize=4)
-def compiled(learner, make_learner, devices: int, eval_episodes: int):
+def compiled(learner, make_learner, env, devices: int, eval_episodes: int):
     """`(shardings, init, run_chunk, evaluate)`: the jitted, seed-vmapped
     functions of a learner; `shardings` None on one device."""
     shardings = None
     if devices > 1:
         mesh = common.device_mesh(devices)
-        axes = common.env_batch_axes(make_learner, learner.config, learner.env)
+        axes = common.env_batch_axes(make_learner, learner.config, env)
         shardings = common.runner_shardings(axes, mesh)
     init = jax.jit(jax.vmap(learner.init), out_shardings=shardings)
-    evaluate = jax.jit(jax.vmap(lambda p, k: common.evaluate(learner, p, learner.env, k, eval_episodes)))
+    evaluate = jax.jit(jax.vmap(lambda p, k: common.evaluate(learner, p, env, k, eval_episodes)))
     return shardings, init, common.chunk_runner(learner, shardings), evaluate
 
 
@@ -402,7 +402,7 @@ def run(s: Setup) -> TrainResult:
     seeds = run_seeds(cfg)
 
     init_keys, eval_keys = common.seed_keys(seeds)
-    shardings, init, run_chunk, evaluate = compiled(learner, module.make_learner, cfg.devices, cfg.eval_episodes)
+    shardings, init, run_chunk, evaluate = compiled(learner, module.make_learner, env, cfg.devices, cfg.eval_episodes)
     ckpt = common.Checkpointer(os.path.join(run_dir, "checkpoints"))
     if cfg.resume is not None:
         runner, iteration = ckpt.restore(jax.eval_shape(jax.vmap(learner.init), init_keys))
