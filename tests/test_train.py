@@ -384,4 +384,5 @@ def test_iql_learns_navigation_2(tmp_path):
     key = jax.random.fold_in(common.seed_keys([0])[1][0], result.iteration)  # the evaluation's own episodes
     rand = jax.jit(lambda k: common.evaluate(RandomPolicy(env.num_agents, env.action_size), None, env, k, 64))(key)
     random_return = float(jnp.mean(rand["return"]))
+    print(f"greedy {learned:.1f} vs random {random_return:.1f}")
     assert learned > random_return + 50, (learned, random_return)
