@@ -3,6 +3,7 @@ the dense-Jacobian batch deadlock (DESIGN.md, "The hang") still happens.
 
     python benchmarks/mjx_tuning.py knobs --task navigation-3 --batch 16
     python benchmarks/mjx_tuning.py hang --task navigation-3 --batch 64 --jacobian dense --timeout 300
+    python benchmarks/mjx_tuning.py hang --task navigation-6 --batch 16 --jacobian sparse --devices 2
 
 `knobs` times one jitted `lax.scan` of vmapped env steps per setting, each in
 its own subprocess (a fresh XLA, and `--xla_force_host_platform_device_count`
@@ -178,7 +179,8 @@ def _frame_name(frame: str) -> str:
 
 def _hang(a) -> None:
     args = {"task": a.task, "batch": a.batch, "steps": 1, "repeats": 1, "jacobian": a.jacobian, "calls": a.calls}
-    r = run_child(args, timeout=a.timeout, dump_stacks=True)
+    args["shard"] = a.devices > 1
+    r = run_child(args, timeout=a.timeout, device_count=a.devices, dump_stacks=True)
     stacks = r.pop("stacks", "")
     print(json.dumps(r))
     # Per thread: its name and the frames that say what it waits on.
@@ -205,6 +207,7 @@ def main(argv=None) -> None:
     h.add_argument("--batch", type=int, default=64)
     h.add_argument("--jacobian", choices=("dense", "sparse"), default="dense")
     h.add_argument("--calls", type=int, default=100, help="jitted env steps (of n_substeps MJX steps) to run")
+    h.add_argument("--devices", type=int, default=1, help="host CPU devices to shard the batch over")
     h.add_argument("--timeout", type=float, default=300.0)
     a = p.parse_args(argv)
     {"knobs": _knobs, "hang": _hang}[a.cmd](a)

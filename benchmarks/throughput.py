@@ -1,26 +1,28 @@
 """Agent-steps per second of each task family on both physics backends, next
 to the physical limit of the machine and the 2-D peers.
 
-    python benchmarks/throughput.py                                   # default grid (many minutes)
+    python benchmarks/throughput.py                                   # default grid (about 25 min)
     python benchmarks/throughput.py --families navigation --n 6 --batches 64 --backends native --peers
-    python benchmarks/throughput.py --markdown benchmarks/RESULTS.table.md
+    python benchmarks/throughput.py --markdown /tmp/table.md          # also write the table
 
 One env step is one agent step (`ctrl_dt` 0.1 s = `n_substeps` physics
 steps); agent-steps/s = env steps/s * num_agents. Each row times
 `jax.jit` of a `lax.scan` over `--steps` steps of `jax.vmap(env.step)` with
 random valid actions, best of `--repeats` calls; compile time is reported
-apart. The `raw` column is the physical limit: one bare `mujoco.rollout` of
-the same compiled model (`env.mj_model`) over the same number of physics
-steps, on all cores, without task logic. Native rows give native/raw, MJX
-rows MJX/native.
+apart. Each time is taken as wall time and as this process's CPU time (all
+threads): on a shared machine the first follows the load, the second much
+less. The `raw` columns are the physical limit: one bare `mujoco.rollout`
+of the same compiled model (`env.mj_model`) over the same number of physics
+steps, on all cores, without task logic, timed between the env's calls.
+Native rows give native/raw, MJX rows MJX/native.
 
 Coverage exists as coverage-Nx5 for N in 2..5 only: each N is measured on
 the nearest valid sensor count (so N = 6 and 15 both run coverage-5x5, once).
 
 Peers, in the same run: VMAS's navigation scenario (torch, CPU) and
 JaxMARL's MPE simple_spread (jit + vmap), with N agents (and N landmarks),
-random discrete actions, one step = one 0.1 s MPE step. Install them with
-`pip install -e .[peers]`; a peer that cannot run prints why in its row.
+random discrete actions, one step = one 0.1 s MPE step. Install them as
+benchmarks/RESULTS.md says; a peer that cannot run prints why in its row.
 """
 
 from __future__ import annotations
@@ -347,8 +349,8 @@ def machine() -> str:
 
 def main(a: Args) -> list[Row]:
     command = "python benchmarks/throughput.py " + " ".join(sys.argv[1:])
-    load0 = os.getloadavg()
-    print(f"# {command}\n# {datetime.datetime.now():%Y-%m-%d %H:%M}  {machine()}")
+    load0, started = os.getloadavg(), datetime.datetime.now()
+    print(f"# {command}\n# {started:%Y-%m-%d %H:%M}  {machine()}")
     print(f"# {a.steps} agent steps per timed call, best of {a.repeats}; load average at start {load0[0]:.1f}")
     print(HEADER)
     print("|" + "---|" * HEADER.count(" | ") + "---|")
@@ -363,7 +365,7 @@ def main(a: Args) -> list[Row]:
         lines = [
             f"Command: `{command}`",
             "",
-            f"Measured {datetime.datetime.now():%Y-%m-%d %H:%M} on {machine()}; "
+            f"Measured {started:%Y-%m-%d %H:%M} to {datetime.datetime.now():%H:%M} on {machine()}; "
             f"load average {load0[0]:.1f} at start and {load1[0]:.1f} at end "
             f"({'shared with other processes' if max(load0[0], load1[0]) > 1.5 else 'otherwise idle'}).",
             f"{a.steps} agent steps per timed call, best of {a.repeats}. MJX grid: N in {list(a.mjx_n)}, "
