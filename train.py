@@ -328,6 +328,12 @@ def build(cfg: TrainConfig, algo_cfg: Any):
         algo_cfg.num_envs % cfg.devices == 0,
         f"num_envs ({algo_cfg.num_envs}) must be divisible by devices ({cfg.devices})",
     )
+    # MJX sharded over forced host devices deadlocks in jaxlib's LAPACK
+    # Cholesky (benchmarks/RESULTS.md, MJX section); on CPU use native.
+    _check(
+        not (cfg.devices > 1 and cfg.backend == "mjx" and jax.default_backend() == "cpu"),
+        "devices > 1 with backend mjx deadlocks on CPU host devices; use --backend native on CPU",
+    )
     _check(
         cfg.devices <= jax.device_count(),
         f"devices: asked for {cfg.devices}, {jax.device_count()} available; on CPU set "

@@ -177,6 +177,7 @@ def test_bootstrap_ci_known_data():
         ({"log_every": 0}, "log_every"),
         ({"num_envs": 3, "devices": 2}, "divisible by devices"),
         ({"devices": 64}, "devices"),
+        ({"devices": 2, "num_envs": 2, "backend": "mjx"}, "deadlocks on CPU"),
         ({"seeds": (1, 1)}, "distinct"),
     ],
 )
