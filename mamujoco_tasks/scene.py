@@ -51,8 +51,12 @@ class SceneConfig:
     """Physics timestep, in seconds."""
     sense_range: float = 0.5
     """Bumper contact gap: bumper distances are reported up to this range (m)."""
-    solver_iterations: int = 4
-    """Newton iterations of the constraint solver; robots on flat ground converge in few."""
+    solver_iterations: int = 8
+    """Most Newton iterations of the constraint solver (both engines stop once
+    converged, in 1-2 on flat ground). With 4, steps where robots push each
+    other with sliding bumper friction stopped unconverged, each backend at
+    its own point, and MJX and the C engine drifted centimetres apart; 8
+    gives the same result as 20, at no measured cost."""
 
 
 def arena(cfg: SceneConfig) -> mujoco.MjSpec:
