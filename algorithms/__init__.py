@@ -12,6 +12,8 @@ import importlib
 ALGORITHMS = {
     "iql": "iql",
     "hmaac": "hmaac",
+    "qmix": "qmix",
+    "rps": "rps",
 }
 
 

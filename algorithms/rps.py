@@ -1,0 +1,395 @@
+"""R-PS: QMIX with role-based partial parameter sharing (seed section 3).
+
+On the QMIX backbone (`algorithms/qmix.py`: replay, double-Q TD target,
+monotonic mixer on the global state):
+
+- Role encoder (seed eqs. 8-12): a VAE encodes agent i's one-hot id to
+  `z ~ N(mu_i, sigma_i)` and decodes the next observation and the reward
+  from `(z, o_i, a_i)`; `L_vae = MSE(o', o'_hat) + MSE(r, r_hat) +
+  kl_weight KL(N(mu, sigma^2) || N(0, 1))`.
+- Roles: after `pretrain_steps` env steps of full sharing (one utility
+  network for everyone, as QMIX), K-means (`algorithms/kmeans.py`) on the
+  latent means `mu_i` assigns agents to K roles, again every
+  `role_interval` iterations. Roles live in the runner as an int array [A];
+  the assignment runs inside `iterate` under `lax.cond`, so it stays jittable.
+  New cluster labels are matched to the previous roles (largest overlap
+  first), so a re-assignment that finds the same groups changes nothing.
+- Utilities (eq. 13): `Q_i = Q^S_role(i)(o_i, id_i) + Q^I_i(o_i)`, K shared
+  role heads and N individual heads, each a stack of parameters with a
+  leading K or N axis. At the first assignment every role head starts from
+  the pre-trained shared network; the individual heads' output layer starts
+  at zero, so `Q^I` grows from nothing under the L1 penalty
+  `l1_coef * mean |Q^I|`.
+- Intrinsic reward (eq. 14): `r^I = mean_i ||o'_i - o'_hat_i||`, the decoder's
+  prediction error, added as `alpha r^I` to the team reward in the TD target (eq. 15).
+- Loss (eq. 16): `L_TD + vae_coef L_vae + l1_coef L1`, one Adam step over all parameters.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+import optax
+from flax import struct
+
+from algorithms import kmeans, mixers, qmix, replay
+from algorithms.networks import MLP
+from algorithms.qmix import Transition, agent_ids, team_reward
+from mamujoco_tasks.wrappers import batched
+
+
+@dataclasses.dataclass(frozen=True)
+class Config(qmix.Config):
+    num_roles: int | None = None
+    """K, the number of roles; None chooses it at each assignment by the
+    silhouette index over K in 2..min(max_roles, A - 1)."""
+    max_roles: int = 4
+    """Largest K tried when `num_roles` is None (the number of role heads kept)."""
+    pretrain_steps: int = 20_000
+    """Env steps (summed over the batch) of full sharing before the first role assignment."""
+    role_interval: int = 200
+    """Iterations between role re-assignments (T)."""
+    individual_hidden: tuple[int, ...] = (32,)
+    """Hidden widths of each agent's individual head Q^I_i."""
+    latent_dim: int = 3
+    """Size of the role latent z."""
+    vae_hidden: tuple[int, ...] = (64,)
+    """Hidden widths of the VAE encoder and decoder."""
+    kl_weight: float = 1.0
+    """Weight of the KL term inside L_vae (eq. 12 uses 1)."""
+    vae_coef: float = 1.0
+    """Weight of L_vae in the total loss (eq. 16 uses 1)."""
+    l1_coef: float = 0.01
+    """lambda: weight of the L1 penalty on the individual utilities."""
+    alpha: float = 0.1
+    """Scale of the intrinsic reward in the TD target."""
+    kmeans_restarts: int = 8
+    """K-means runs from different k-means++ seeds; the lowest inertia wins."""
+
+
+def validate(config: Config, env) -> None:
+    qmix.validate(config, env)
+    a = env.num_agents
+    if config.num_roles is not None and not 1 <= config.num_roles <= a:
+        raise ValueError(f"num_roles must be in 1..{a} (the number of agents) or None, got {config.num_roles}")
+    if config.num_roles is None and not 2 <= min(config.max_roles, a - 1):
+        raise ValueError(
+            f"num_roles=None chooses K in 2..min(max_roles, A - 1) by silhouette, which needs max_roles >= 2 "
+            f"and at least 3 agents (got max_roles={config.max_roles}, A={a}); set num_roles"
+        )
+    for name in ("latent_dim", "role_interval", "kmeans_restarts"):
+        if getattr(config, name) < 1:
+            raise ValueError(f"{name} must be >= 1, got {getattr(config, name)}")
+    for name in ("pretrain_steps", "kl_weight", "vae_coef", "l1_coef", "alpha"):
+        if getattr(config, name) < 0:
+            raise ValueError(f"{name} must be >= 0, got {getattr(config, name)}")
+    if any(h < 1 for h in config.individual_hidden + config.vae_hidden):
+        raise ValueError("individual_hidden and vae_hidden widths must be >= 1")
+
+
+# -- losses (pure functions of arrays, tested on hand-worked values) ----------
+def gaussian_kl(mu: jax.Array, log_std: jax.Array) -> jax.Array:
+    """KL(N(mu, sigma^2) || N(0, 1)) summed over the last axis."""
+    return 0.5 * jnp.sum(mu**2 + jnp.exp(2 * log_std) - 1.0 - 2 * log_std, axis=-1)
+
+
+def vae_loss(pred_obs, pred_reward, next_obs, reward, mu, log_std, kl_weight: float):
+    """Eq. 12 with eq. 11's reward term. `pred_obs`, `next_obs`: `[B, A, O]`;
+    `pred_reward`, `reward`: `[B, A]`; `mu`, `log_std`: `[A, L]`.
+    Returns (loss, reconstruction, kl)."""
+    recon = jnp.mean(jnp.mean((pred_obs - next_obs) ** 2, axis=-1) + (pred_reward - reward) ** 2)
+    kl = gaussian_kl(mu, log_std).mean()
+    return recon + kl_weight * kl, recon, kl
+
+
+def intrinsic_reward(pred_obs: jax.Array, next_obs: jax.Array) -> jax.Array:
+    """Eq. 14: `[B, A, O]` -> `[B]`, the decoder's next-observation error
+    (Euclidean distance) averaged over agents."""
+    return jnp.linalg.norm(pred_obs - next_obs, axis=-1).mean(axis=-1)
+
+
+def l1_penalty(q_individual: jax.Array) -> jax.Array:
+    """Mean |Q^I| over every batch entry, agent and action."""
+    return jnp.mean(jnp.abs(q_individual))
+
+
+def match_labels(labels: jax.Array, prev: jax.Array, k: int) -> jax.Array:
+    """Renames cluster `labels [A]` (values < k) to the previous roles `prev`
+    they overlap most, greedily by overlap count; unmatched clusters take the
+    remaining role ids."""
+    overlap = jax.nn.one_hot(labels, k).T @ jax.nn.one_hot(prev, k)  # [new, old]
+
+    def body(_, carry):
+        overlap, mapping = carry
+        # -1 marks rows/columns already matched; ties resolve to the lowest ids.
+        i, j = jnp.unravel_index(jnp.argmax(overlap), overlap.shape)
+        mapping = mapping.at[i].set(j)
+        overlap = overlap.at[i, :].set(-1.0).at[:, j].set(-1.0)
+        return overlap, mapping
+
+    _, mapping = jax.lax.fori_loop(0, k, body, (overlap, jnp.zeros(k, jnp.int32)))
+    return mapping[labels]
+
+
+# -- networks ------------------------------------------------------------------
+class RoleVAE(nn.Module):
+    """Encoder: one-hot id -> (mu, log_std) of z; decoder: (z, o, one-hot a)
+    -> (next obs, reward)."""
+
+    hidden: tuple[int, ...]
+    latent_dim: int
+    obs_dim: int
+    num_actions: int
+
+    def setup(self):
+        self.encoder = MLP(self.hidden, 2 * self.latent_dim)
+        self.decoder = MLP(self.hidden, self.obs_dim + 1)
+
+    def encode(self, ids: jax.Array) -> tuple[jax.Array, jax.Array]:
+        mu, log_std = jnp.split(self.encoder(ids), 2, axis=-1)
+        return mu, jnp.clip(log_std, -5.0, 2.0)
+
+    def decode(self, z, obs, action):
+        out = self.decoder(jnp.concatenate([z, obs, jax.nn.one_hot(action, self.num_actions)], axis=-1))
+        return out[..., :-1], out[..., -1]
+
+    def __call__(self, ids, obs, action):
+        mu, _ = self.encode(ids)
+        return self.decode(jnp.broadcast_to(mu, obs.shape[:-1] + mu.shape[-1:]), obs, action)
+
+
+@struct.dataclass
+class AgentParams:
+    role: dict  # role heads Q^S, each leaf [K, ...]
+    individual: dict  # individual heads Q^I, each leaf [A, ...]
+
+
+@struct.dataclass
+class PolicyParams:
+    agent: AgentParams
+    roles: jax.Array  # [A] int32
+    individual_on: jax.Array  # [] float: 0 during pre-training (full sharing), 1 after
+
+
+@struct.dataclass
+class Params:
+    agent: AgentParams
+    mixer: dict
+    vae: dict
+
+
+@struct.dataclass
+class Runner:
+    params: Params
+    target: Params
+    opt_state: optax.OptState
+    buffer: replay.Buffer
+    env_state: object
+    key: jax.Array
+    step: jax.Array  # [] int32 env steps so far (summed over the batch)
+    updates: jax.Array  # [] int32 gradient steps so far
+    iteration: jax.Array  # [] int32
+    roles: jax.Array  # [A] int32 role of each agent (all 0 while pre-training)
+    assigned: jax.Array  # [] bool: roles have been assigned once
+    last_assign: jax.Array  # [] int32 iteration of the last assignment
+    num_roles: jax.Array  # [] int32 K in use
+
+
+class RPS:
+    def __init__(self, config: Config, env):
+        validate(config, env)
+        self.config = config
+        self.env = env
+        self.benv = batched(env, config.num_envs)
+        a = self.num_agents = env.num_agents
+        self.steps_per_iteration = config.rollout_len * config.num_envs
+        self.num_heads = config.num_roles or min(config.max_roles, a - 1)
+        self.role_net = MLP(features=config.hidden, out=env.action_size)
+        self.individual_net = MLP(features=config.individual_hidden, out=env.action_size)
+        self.mixer = mixers.QMixer(embed_dim=config.mixer_embed, hyper_hidden=config.mixer_hyper_hidden)
+        self.vae = RoleVAE(config.vae_hidden, config.latent_dim, env.observation_size, env.action_size)
+        self.optimizer = optax.chain(optax.clip_by_global_norm(config.max_grad_norm), optax.adam(config.lr))
+
+    # -- networks ------------------------------------------------------------
+    def agent_q(self, p: PolicyParams, obs: jax.Array) -> tuple[jax.Array, jax.Array]:
+        """`obs [..., A, O]` -> (`Q_i [..., A, num_actions]`, `Q^I_i` the individual parts)."""
+        a = self.num_agents
+        role_params = jax.tree.map(lambda x: x[p.roles], p.agent.role)  # [A, ...] each agent's role head
+        x_shared = jnp.concatenate([obs, agent_ids(a, obs.shape[:-2])], axis=-1)
+        per_agent = lambda net: jax.vmap(net.apply, in_axes=(0, -2), out_axes=-2)
+        q_shared = per_agent(self.role_net)(role_params, x_shared)
+        q_ind = per_agent(self.individual_net)(p.agent.individual, obs) * p.individual_on
+        return q_shared + q_ind, q_ind
+
+    def _policy(self, params: Params, runner: Runner) -> PolicyParams:
+        return PolicyParams(params.agent, runner.roles, runner.assigned.astype(jnp.float32))
+
+    def loss(self, params: Params, target: Params, runner: Runner, batch: Transition, key: jax.Array):
+        cfg = self.config
+        a = self.num_agents
+        online, tgt = self._policy(params, runner), self._policy(target, runner)
+        # VAE (eqs. 11-12): z sampled per transition and agent by reparameterisation.
+        mu, log_std = self.vae.apply(params.vae, jnp.eye(a), method=RoleVAE.encode)
+        eps = jax.random.normal(key, batch.obs.shape[:-1] + mu.shape[-1:])
+        z = mu + jnp.exp(log_std) * eps
+        pred_obs, pred_rew = self.vae.apply(params.vae, z, batch.obs, batch.action, method=RoleVAE.decode)
+        l_vae, recon, kl = vae_loss(pred_obs, pred_rew, batch.next_obs, batch.reward, mu, log_std, cfg.kl_weight)
+        r_int = jax.lax.stop_gradient(intrinsic_reward(pred_obs, batch.next_obs))
+        # TD (eq. 15) on the QMIX backbone, with the intrinsic reward.
+        q, q_ind = self.agent_q(online, batch.obs)
+        chosen = jnp.take_along_axis(q, batch.action[..., None], axis=-1)[..., 0]
+        q_tot = self.mixer.apply(params.mixer, chosen, batch.state)
+        y = mixers.double_q_target(
+            cfg.reward_scale * team_reward(batch.reward) + cfg.alpha * r_int,
+            batch.terminated,
+            cfg.gamma,
+            self.agent_q(online, batch.next_obs)[0],
+            self.agent_q(tgt, batch.next_obs)[0],
+            lambda qs: self.mixer.apply(target.mixer, qs, batch.next_state),
+        )
+        l_td = jnp.mean((q_tot - jax.lax.stop_gradient(y)) ** 2)
+        l_l1 = l1_penalty(q_ind)
+        loss = l_td + cfg.vae_coef * l_vae + cfg.l1_coef * l_l1
+        return loss, {
+            "loss/total": loss,
+            "loss/td": l_td,
+            "loss/vae": l_vae,
+            "loss/vae_recon": recon,
+            "loss/vae_kl": kl,
+            "loss/l1": l_l1,
+            "train/intrinsic_reward": r_int.mean(),
+            "train/q_tot": q_tot.mean(),
+        }
+
+    # -- roles -----------------------------------------------------------------
+    def _assign_roles(self, runner: Runner) -> Runner:
+        cfg = self.config
+        key, k_means = jax.random.split(runner.key)
+        mu, _ = self.vae.apply(runner.params.vae, jnp.eye(self.num_agents), method=RoleVAE.encode)
+        if cfg.num_roles is not None:
+            labels = kmeans.kmeans(k_means, mu, cfg.num_roles, cfg.kmeans_restarts).labels
+            k = jnp.asarray(cfg.num_roles, jnp.int32)
+        else:
+            labels, k, _ = kmeans.choose_k(k_means, mu, range(2, self.num_heads + 1), cfg.kmeans_restarts)
+        roles = match_labels(labels, runner.roles, self.num_heads)
+
+        # First assignment: every role head starts from the pre-trained shared head 0.
+        def spread(p: Params) -> Params:
+            role = jax.tree.map(lambda x: jnp.where(runner.assigned, x, jnp.broadcast_to(x[0], x.shape)), p.agent.role)
+            return p.replace(agent=p.agent.replace(role=role))
+
+        return runner.replace(
+            params=spread(runner.params),
+            target=spread(runner.target),
+            key=key,
+            roles=roles,
+            assigned=jnp.array(True),
+            last_assign=runner.iteration,
+            num_roles=k,
+        )
+
+    # -- Learner protocol ------------------------------------------------------
+    def init(self, key: jax.Array) -> Runner:
+        cfg = self.config
+        k_role, k_ind, k_mixer, k_vae, k_env, key = jax.random.split(key, 6)
+        a, o, s = self.num_agents, self.env.observation_size, self.env.global_state_size
+        role = jax.vmap(lambda k: self.role_net.init(k, jnp.zeros((o + a,))))(jax.random.split(k_role, self.num_heads))
+        individual = jax.vmap(lambda k: self.individual_net.init(k, jnp.zeros((o,))))(jax.random.split(k_ind, a))
+        # Individual heads output zero at first: Q^I grows from nothing once roles exist.
+        last = f"Dense_{len(cfg.individual_hidden)}"
+        individual["params"][last] = jax.tree.map(jnp.zeros_like, individual["params"][last])
+        params = Params(
+            agent=AgentParams(role=role, individual=individual),
+            mixer=self.mixer.init(k_mixer, jnp.zeros((a,)), jnp.zeros((s,))),
+            vae=self.vae.init(k_vae, jnp.eye(a), jnp.zeros((a, o)), jnp.zeros((a,), jnp.int32)),
+        )
+        example = Transition(
+            obs=jnp.zeros((a, o)),
+            action=jnp.zeros((a,), jnp.int32),
+            reward=jnp.zeros((a,)),
+            terminated=jnp.zeros((), bool),
+            next_obs=jnp.zeros((a, o)),
+            state=jnp.zeros((s,)),
+            next_state=jnp.zeros((s,)),
+        )
+        z = jnp.zeros((), jnp.int32)
+        return Runner(
+            params=params,
+            target=params,
+            opt_state=self.optimizer.init(params),
+            buffer=replay.init(example, cfg.buffer_size),
+            env_state=self.benv.reset(k_env),
+            key=key,
+            step=z,
+            updates=z,
+            iteration=z,
+            roles=jnp.zeros((a,), jnp.int32),
+            assigned=jnp.array(False),
+            last_assign=z,
+            num_roles=jnp.ones((), jnp.int32),
+        )
+
+    def _update(self, runner: Runner, key: jax.Array) -> tuple[Runner, dict]:
+        cfg = self.config
+        k_batch, k_vae = jax.random.split(key)
+        batch = replay.sample(runner.buffer, k_batch, cfg.batch_size)
+        grads, metrics = jax.grad(self.loss, has_aux=True)(runner.params, runner.target, runner, batch, k_vae)
+        updates, opt_state = self.optimizer.update(grads, runner.opt_state, runner.params)
+        params = optax.apply_updates(runner.params, updates)
+        n = runner.updates + 1
+        target = jax.tree.map(
+            lambda t, p: jnp.where(n % cfg.target_update_interval == 0, p, t),
+            runner.target,
+            qmix.polyak(runner.target, params, cfg.tau),
+        )
+        return runner.replace(params=params, target=target, opt_state=opt_state, updates=n), metrics
+
+    def iterate(self, runner: Runner) -> tuple[Runner, dict[str, jax.Array]]:
+        cfg = self.config
+        due = jnp.where(
+            runner.assigned,
+            runner.iteration - runner.last_assign >= cfg.role_interval,
+            runner.step >= cfg.pretrain_steps,
+        )
+        prev_roles = runner.roles
+        runner = jax.lax.cond(due, self._assign_roles, lambda r: r, runner)
+
+        key, k_collect, k_update = jax.random.split(runner.key, 3)
+        epsilon = mixers.linear_epsilon(runner.step, cfg.eps_start, cfg.eps_end, cfg.eps_decay_steps)
+        policy_params = self._policy(runner.params, runner)
+
+        def policy(obs, k):
+            return mixers.epsilon_greedy(k, self.agent_q(policy_params, obs)[0], epsilon)
+
+        env_state, traj = qmix.collect(self.benv, runner.env_state, k_collect, policy, cfg.rollout_len)
+        runner = runner.replace(
+            env_state=env_state,
+            buffer=replay.add_batch(runner.buffer, traj),
+            key=key,
+            step=runner.step + self.steps_per_iteration,
+        )
+        runner, metrics = qmix.update_phase(self._update, runner, k_update, cfg)
+        runner = runner.replace(iteration=runner.iteration + 1)
+        metrics.update(qmix.episode_metrics(env_state))
+        metrics["train/epsilon"] = epsilon
+        metrics["roles/num_roles"] = runner.num_roles.astype(jnp.float32)
+        metrics["roles/changed"] = (runner.roles != prev_roles).sum().astype(jnp.float32)
+        return runner, metrics
+
+    def policy_params(self, runner: Runner) -> PolicyParams:
+        return self._policy(runner.params, runner)
+
+    def policy_init(self, params, env_state, key):
+        return {}
+
+    def act(self, params: PolicyParams, carry, env_state, key, greedy: bool):
+        q, _ = self.agent_q(params, env_state.obs)
+        eps = 0.0 if greedy else self.config.eps_end
+        return mixers.epsilon_greedy(key, q, eps), carry
+
+
+def make_learner(config: Config, env) -> RPS:
+    return RPS(config, env)

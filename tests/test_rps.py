@@ -1,0 +1,321 @@
+"""R-PS: the VAE loss (eq. 12), intrinsic reward (eq. 14), L1 term and Q
+decomposition (eq. 13) on hand-worked values; role assignment by K-means;
+config checks; a smoke run vmapped over seeds; and a learning test on a
+small foraging scene (slow)."""
+
+import dataclasses
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import algorithms
+from algorithms import rps
+from mamujoco_tasks import make, registry
+from mamujoco_tasks.robots import RobotConfig
+from mamujoco_tasks.scene import SceneConfig
+
+
+def test_registered():
+    assert algorithms.get("rps") is rps
+
+
+# -- losses on hand-worked values ------------------------------------------------
+PRED_OBS = jnp.array([[[1.0, 0.0], [0.0, 0.0]]])  # [B=1, A=2, O=2]
+NEXT_OBS = jnp.array([[[0.0, 0.0], [0.0, 2.0]]])
+PRED_REW = jnp.array([[0.5, 0.0]])
+REWARD = jnp.array([[0.0, 1.0]])
+MU = jnp.array([[1.0, 0.0], [0.0, 0.0]])  # [A=2, L=2]
+LOG_STD = jnp.array([[0.0, 0.0], [0.0, math.log(2.0)]])
+
+
+def test_gaussian_kl_by_hand():
+    kl = rps.gaussian_kl(MU, LOG_STD)
+    # agent 0: 0.5 (mu^2) = 0.5; agent 1: 0.5 (sigma^2 - 1 - log sigma^2) = 0.5 (4 - 1 - 2 ln 2) = 0.806853
+    np.testing.assert_allclose(kl, [0.5, 0.5 * (3.0 - 2.0 * math.log(2.0))], atol=1e-6)
+    assert float(rps.gaussian_kl(jnp.zeros((1, 3)), jnp.zeros((1, 3)))[0]) == 0.0  # the prior itself
+
+
+def test_vae_loss_by_hand():
+    loss, recon, kl = rps.vae_loss(PRED_OBS, PRED_REW, NEXT_OBS, REWARD, MU, LOG_STD, kl_weight=0.5)
+    # obs MSE per agent: (1 + 0) / 2 = 0.5 and (0 + 4) / 2 = 2; reward squared error: 0.25 and 1;
+    # reconstruction = mean(0.75, 3) = 1.875
+    assert float(recon) == pytest.approx(1.875, abs=1e-6)
+    # KL = mean(0.5, 0.806853) = 0.653426
+    assert float(kl) == pytest.approx(0.653426, abs=1e-6)
+    # loss = 1.875 + 0.5 * 0.653426 = 2.201713
+    assert float(loss) == pytest.approx(2.201713, abs=1e-6)
+
+
+def test_intrinsic_reward_by_hand():
+    # distances ||o' - o'_hat||: agent 0: 1, agent 1: 2 -> mean 1.5
+    np.testing.assert_allclose(rps.intrinsic_reward(PRED_OBS, NEXT_OBS), [1.5], atol=1e-6)
+
+
+def test_l1_penalty_by_hand():
+    # mean(|1|, |-2|, |0|, |3|) = 1.5
+    assert float(rps.l1_penalty(jnp.array([[1.0, -2.0], [0.0, 3.0]]))) == pytest.approx(1.5)
+
+
+def test_match_labels_keeps_previous_role_ids():
+    # New clusters {0, 1}, {2, 3}, {4} labelled 1, 0, 2; previously {0, 1} were role 0, {2, 3, 4} role 1.
+    labels = jnp.array([1, 1, 0, 0, 2])
+    prev = jnp.array([0, 0, 1, 1, 1])
+    # new 1 -> old 0 and new 0 -> old 1 (2 agents each); new 2 overlaps old 1, taken, so it gets role 2.
+    np.testing.assert_array_equal(rps.match_labels(labels, prev, 3), [0, 0, 1, 1, 2])
+    # The same grouping under other names changes nothing.
+    np.testing.assert_array_equal(rps.match_labels(jnp.array([2, 0, 2, 0]), jnp.array([1, 0, 1, 0]), 3), [1, 0, 1, 0])
+
+
+# -- networks: eq. 13 and role assignment ------------------------------------------
+@pytest.fixture(scope="module")
+def nav4():
+    return make("navigation-4", backend="native")
+
+
+def _params(learner, key):
+    """Params built from the networks alone (no env reset needed)."""
+    cfg, a = learner.config, learner.num_agents
+    o, s = learner.env.observation_size, learner.env.global_state_size
+    k_role, k_ind, k_mix, k_vae = jax.random.split(key, 4)
+    role = jax.vmap(lambda k: learner.role_net.init(k, jnp.zeros(o + a)))(jax.random.split(k_role, learner.num_heads))
+    individual = jax.vmap(lambda k: learner.individual_net.init(k, jnp.zeros(o)))(jax.random.split(k_ind, a))
+    vae = learner.vae.init(k_vae, jnp.eye(a), jnp.zeros((a, o)), jnp.zeros(a, jnp.int32))
+    del cfg
+    return rps.Params(
+        agent=rps.AgentParams(role=role, individual=individual),
+        mixer=learner.mixer.init(k_mix, jnp.zeros(a), jnp.zeros(s)),
+        vae=vae,
+    )
+
+
+def test_q_is_role_head_plus_individual_head(nav4):
+    learner = rps.make_learner(rps.Config(num_roles=2), nav4)
+    params = _params(learner, jax.random.key(0))
+    roles = jnp.array([1, 0, 1, 1])
+    obs = jax.random.normal(jax.random.key(1), (3, 4, nav4.observation_size))
+    on = rps.PolicyParams(params.agent, roles, jnp.array(1.0))
+    agent_q = jax.jit(learner.agent_q)
+    q, q_ind = agent_q(on, obs)
+    assert q.shape == q_ind.shape == (3, 4, nav4.action_size)
+
+    @jax.jit
+    def by_agent(i, role):
+        head = jax.tree.map(lambda x: x[role], params.agent.role)
+        ind = jax.tree.map(lambda x: x[i], params.agent.individual)
+        x = jnp.concatenate([obs[:, i], jnp.broadcast_to(jax.nn.one_hot(i, 4), (3, 4))], -1)
+        return learner.role_net.apply(head, x), learner.individual_net.apply(ind, obs[:, i])
+
+    for i in range(4):
+        q_s, q_i = by_agent(i, roles[i])
+        np.testing.assert_allclose(q[:, i], q_s + q_i, atol=1e-5)
+        np.testing.assert_allclose(q_ind[:, i], q_i, atol=1e-5)
+    # Pre-training (individual heads off): the role head alone.
+    q_off, q_ind_off = agent_q(rps.PolicyParams(params.agent, roles, jnp.array(0.0)), obs)
+    np.testing.assert_allclose(q_off, q - q_ind, atol=1e-5)
+    assert float(jnp.abs(q_ind_off).max()) == 0.0
+
+
+def _vae_with_means(vae_params, means):
+    """Encoder weights that map one-hot id i to latent mean `means[i]` (log std 0):
+    the hidden layer copies the one-hot, the output layer reads the means off it."""
+    p = jax.tree.map(np.array, vae_params)
+    enc = p["params"]["encoder"]
+    a, latent = means.shape
+    enc["Dense_0"]["kernel"][:] = 0.0
+    enc["Dense_0"]["kernel"][np.arange(a), np.arange(a)] = 1.0
+    enc["Dense_0"]["bias"][:] = 0.0
+    enc["Dense_1"]["kernel"][:] = 0.0
+    enc["Dense_1"]["kernel"][:a, :latent] = means
+    enc["Dense_1"]["bias"][:] = 0.0
+    return p
+
+
+def test_role_assignment_by_kmeans_on_latent_means(nav4):
+    learner = rps.make_learner(rps.Config(num_roles=None, max_roles=3), nav4)
+    params = _params(learner, jax.random.key(0))
+    means = np.array([[3.0, 0.0, 0.1], [-3.0, 0.1, 0.0], [3.1, 0.0, 0.0], [-3.0, 0.0, -0.1]], np.float32)
+    params = params.replace(vae=_vae_with_means(params.vae, means))
+    z = jnp.zeros((), jnp.int32)
+    runner = rps.Runner(
+        params=params,
+        target=params,
+        opt_state=None,
+        buffer=None,
+        env_state=None,
+        key=jax.random.key(1),
+        step=z,
+        updates=z,
+        iteration=jnp.array(7, jnp.int32),
+        roles=jnp.zeros(4, jnp.int32),
+        assigned=jnp.array(False),
+        last_assign=z,
+        num_roles=jnp.ones((), jnp.int32),
+    )
+    assign = jax.jit(learner._assign_roles)
+    out = assign(runner)
+    roles = np.asarray(out.roles)
+    # Two clusters {0, 2} and {1, 3}; silhouette prefers K = 2 over K = 3.
+    assert int(out.num_roles) == 2
+    assert roles[0] == roles[2] and roles[1] == roles[3] and roles[0] != roles[1]
+    assert bool(out.assigned) and int(out.last_assign) == 7
+    # First assignment: every role head starts as the pre-trained head 0.
+    for leaf in jax.tree.leaves(out.params.agent.role) + jax.tree.leaves(out.target.agent.role):
+        np.testing.assert_array_equal(leaf, jnp.broadcast_to(leaf[0], leaf.shape))
+    # Re-assignment with the same grouping keeps the role ids and leaves the heads alone.
+    again = assign(out.replace(roles=jnp.array([2, 1, 2, 1], jnp.int32)))
+    np.testing.assert_array_equal(again.roles, [2, 1, 2, 1])
+    assert all(bool(jnp.all(a == b)) for a, b in zip(jax.tree.leaves(out.params), jax.tree.leaves(again.params)))
+
+
+@pytest.mark.parametrize(
+    "field, value, match",
+    [
+        ("num_roles", 5, "num_roles"),
+        ("num_roles", 0, "num_roles"),
+        ("latent_dim", 0, "latent_dim"),
+        ("role_interval", 0, "role_interval"),
+        ("alpha", -1.0, "alpha"),
+        ("batch_size", 20000, "batch_size"),
+    ],
+)
+def test_bad_config(nav4, field, value, match):
+    with pytest.raises(ValueError, match=match):
+        rps.make_learner(dataclasses.replace(rps.Config(), **{field: value}), nav4)
+
+
+def test_choosing_k_needs_three_agents():
+    with pytest.raises(ValueError, match="num_roles"):
+        rps.make_learner(rps.Config(num_roles=None), make("navigation-2", backend="native"))
+
+
+# -- smoke: a short run, vmapped over seeds as train.py does ----------------------
+needs_foraging = pytest.mark.skipif(
+    "foraging-2" not in registry.ALIASES, reason="foraging-N is not registered (mamujoco_tasks/foraging.py)"
+)
+
+# A small foraging scene: 2 x 2 m arena, every robot and item level 1 (any robot
+# loads any item alone), 3 items in reach 0.4 m, fast robots (0.8 m/s), 50 steps.
+SMALL_FORAGING = dict(
+    scene=SceneConfig(half_width=1.0),
+    max_level=1,
+    max_food_level=1,
+    num_food=3,
+    reach=0.4,
+    robot=RobotConfig(max_wheel_speed=20.0),
+    episode_length=50,
+    check_actions=False,
+)
+SMOKE = rps.Config(
+    num_envs=4,
+    rollout_len=4,
+    updates_per_iteration=1,
+    batch_size=16,
+    buffer_size=256,
+    learning_starts=32,
+    hidden=(16,),
+    individual_hidden=(8,),
+    vae_hidden=(16,),
+    pretrain_steps=48,
+    role_interval=2,
+    num_roles=None,
+    max_roles=2,
+)
+
+
+def _all_moved(before, after) -> bool:
+    return all(float(jnp.abs(a - b).max()) > 0 for a, b in zip(jax.tree.leaves(before), jax.tree.leaves(after)))
+
+
+@needs_foraging
+def test_smoke_vmapped_over_seeds():
+    env = make("foraging-3", backend="native", **dict(SMALL_FORAGING, episode_length=5))
+    learner = rps.make_learner(SMOKE, env)
+    runner = jax.jit(jax.vmap(learner.init))(jax.random.split(jax.random.key(0), 2))
+    before = runner.params
+    run = jax.jit(jax.vmap(lambda r: jax.lax.scan(lambda r, _: learner.iterate(r), r, None, length=6)))
+    runner, metrics = run(runner)
+    # 16 env steps per iteration: updates from iteration 2 on, roles from iteration 3 (48 steps) on.
+    np.testing.assert_array_equal(runner.updates, [5, 5])
+    assert bool(runner.assigned.all())
+    assert int(runner.roles.max()) < learner.num_heads
+    for k, v in metrics.items():
+        assert bool(jnp.all(jnp.isfinite(v))), k
+    assert float(metrics["loss/td"][:, -1].min()) > 0.0 and float(metrics["loss/vae"][:, -1].min()) > 0.0
+    assert float(metrics["loss/l1"][:, :3].max()) == 0.0  # individual heads off while pre-training
+    assert float(metrics["loss/l1"][:, -1].min()) > 0.0
+    np.testing.assert_array_equal(metrics["roles/num_roles"][:, -1], [2.0, 2.0])
+    # Every parameter group trained: mixer, VAE, individual heads, and the role heads in use.
+    for group in ("mixer", "vae"):
+        assert _all_moved(getattr(before, group), getattr(runner.params, group)), group
+    assert _all_moved(before.agent.individual, runner.params.agent.individual)
+    in_use = int(runner.roles[0, 0])
+    head = lambda p: jax.tree.map(lambda x: x[0, in_use], p.agent.role)
+    assert _all_moved(head(before), head(runner.params))
+    params = jax.tree.map(lambda x: x[0], learner.policy_params(runner))
+    state = jax.jit(env.reset)(jax.random.key(3))
+    carry = learner.policy_init(params, state, jax.random.key(4))
+    actions, _ = jax.jit(learner.act, static_argnums=4)(params, carry, state, jax.random.key(5), True)
+    assert actions.shape == (3,) and actions.dtype == jnp.int32
+
+
+# -- learning ----------------------------------------------------------------------
+def _returns(env, act, key, episodes):
+    """Return (reward summed over agents and steps) of `episodes` fresh episodes
+    of `act(state, key) -> actions`."""
+
+    def episode(k):
+        k_reset, k_steps = jax.random.split(k)
+
+        def step(c, k):
+            state, ret = c
+            state = env.step(state, act(state, k))
+            return (state, ret + state.reward.sum()), None
+
+        (_, ret), _ = jax.lax.scan(
+            step, (env.reset(k_reset), 0.0), jax.random.split(k_steps, env.config.episode_length)
+        )
+        return ret
+
+    return jax.jit(jax.vmap(episode))(jax.random.split(key, episodes))
+
+
+LEARN = rps.Config(
+    num_envs=16,
+    rollout_len=4,
+    updates_per_iteration=4,
+    batch_size=128,
+    lr=1e-3,
+    learning_starts=1000,
+    eps_decay_steps=30_000,
+    pretrain_steps=20_000,
+    role_interval=200,
+    num_roles=2,
+    alpha=0.1,
+    reward_scale=10.0,
+)
+
+
+@pytest.mark.slow
+@needs_foraging
+def test_rps_learns_small_foraging():
+    """Budget: 1600 iterations = 102,400 env steps (about 2 minutes on 2 cores).
+    Seed 1 and the margin were fixed before the first run of this test.
+    Greedy return over 64 fresh episodes must beat a uniform-random policy's
+    (0.44-0.50 here; a scripted drive-to-nearest-and-load policy gets 2.6) by 0.3.
+    Measured: greedy 0.87, random 0.50 (deterministic on rerun)."""
+    env = make("foraging-2", backend="native", **SMALL_FORAGING)
+    learner = rps.make_learner(LEARN, env)
+    run = jax.jit(lambda r: jax.lax.scan(lambda r, _: learner.iterate(r), r, None, length=400))
+    runner = jax.jit(learner.init)(jax.random.key(1))
+    for _ in range(4):
+        runner, metrics = run(runner)
+    assert int(runner.step) == 102_400 and bool(runner.assigned)
+    params = learner.policy_params(runner)
+    eval_key = jax.random.key(1234)
+    trained = _returns(env, lambda s, k: learner.act(params, {}, s, k, True)[0], eval_key, 64).mean()
+    random = _returns(env, lambda s, k: jax.random.randint(k, (2,), 0, env.action_size), eval_key, 64).mean()
+    print(f"greedy return {float(trained):.3f}, random {float(random):.3f}")
+    assert float(trained) > float(random) + 0.3
