@@ -14,6 +14,9 @@ import dataclasses
 NAV_ALGOS = ("iql", "coma", "qmix", "mappo", "hmaac")
 COV_ALGOS = ("hitmac", "qmix", "coma", "mappo", "iql", "hmaac")
 FORAGE_ALGOS = ("rps", "maac")
+# Foraging rewards are small and sparse; the value learners need them scaled
+# up to learn within a CPU budget (algorithms/qmix.py, Config.reward_scale).
+FORAGE_OVERRIDES = (("rps", (("reward_scale", 10.0),)), ("qmix", (("reward_scale", 10.0),)))
 
 
 @dataclasses.dataclass(frozen=True)
@@ -28,6 +31,8 @@ class Preset:
     """The paper's budget (seed section 4.1.2)."""
     cpu_seeds: tuple[int, ...] = (0, 1, 2)
     full_seeds: tuple[int, ...] = (0, 1, 2, 3, 4)
+    algo_overrides: tuple[tuple[str, tuple[tuple[str, object], ...]], ...] = ()
+    """Per-algorithm Config overrides, as ((algo, ((field, value), ...)), ...)."""
     measure: str = "return"
     """What the table reports: the greedy return summed over agents, or
     `update_time` (wall seconds per 1000 env steps of training, Fig. 12)."""
@@ -37,7 +42,13 @@ PRESETS = {
     "nav6": Preset("Fig. 7", ("navigation-6",), NAV_ALGOS, cpu_steps=200_000),
     "cov4x5": Preset("Fig. 8", ("coverage-4x5",), COV_ALGOS, cpu_steps=200_000),
     "cov-scale": Preset("Fig. 10", tuple(f"coverage-{n}x5" for n in range(2, 6)), COV_ALGOS, cpu_steps=100_000),
-    "forage-scale": Preset("Fig. 11", tuple(f"foraging-{n}" for n in range(7, 16)), FORAGE_ALGOS, cpu_steps=100_000),
+    "forage-scale": Preset(
+        "Fig. 11",
+        tuple(f"foraging-{n}" for n in range(7, 16)),
+        FORAGE_ALGOS,
+        cpu_steps=100_000,
+        algo_overrides=FORAGE_OVERRIDES,
+    ),
     "forage-time": Preset(
         "Fig. 12",
         tuple(f"foraging-{n}" for n in (6, 9, 12, 15)),
@@ -45,6 +56,13 @@ PRESETS = {
         cpu_steps=20_000,
         cpu_seeds=(0,),
         measure="update_time",
+        algo_overrides=FORAGE_OVERRIDES,
     ),
-    "forage-curves": Preset("Fig. 13", tuple(f"foraging-{n}" for n in (6, 8, 10, 12)), FORAGE_ALGOS, cpu_steps=200_000),
+    "forage-curves": Preset(
+        "Fig. 13",
+        tuple(f"foraging-{n}" for n in (6, 8, 10, 12)),
+        FORAGE_ALGOS,
+        cpu_steps=200_000,
+        algo_overrides=FORAGE_OVERRIDES,
+    ),
 }

@@ -57,8 +57,10 @@ def main(argv=None) -> None:
                 checkpoint_every=max(steps // 4, 1),
                 log_every=max(steps // 20, 1),
             )
+            overrides = dict(dict(preset.algo_overrides).get(algo, ()))
+            algo_cfg = algorithms.get(algo).Config(**overrides)
             try:
-                result = train.main(cfg)
+                result = train.main(cfg, algo_cfg)
             except ValueError as e:  # a task/algo mismatch is a row, not a crash
                 rows.append((task, algo, f"not run: {e}", ""))
                 continue
