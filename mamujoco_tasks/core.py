@@ -233,6 +233,11 @@ def _check_key(key) -> jax.Array:
         jnp.issubdtype(key.dtype, jax.dtypes.prng_key) or (key.dtype == jnp.uint32 and key.shape == (2,))
     ):
         raise ValueError(f"key: expected a JAX PRNG key (jax.random.key(seed)), got {type(key).__name__}")
+    if jnp.issubdtype(key.dtype, jax.dtypes.prng_key) and key.shape != ():
+        raise ValueError(
+            f"key: expected one PRNG key, got a batch of shape {key.shape}; "
+            "vmap reset over the keys (or use wrappers.VmapWrapper)"
+        )
     return key
 
 

@@ -1,0 +1,108 @@
+"""Bad input gets a clear error at the API edge, naming what was wrong:
+task names, overrides, backends, keys and actions, eagerly and under jit."""
+
+import jax
+import jax.numpy as jnp
+import pytest
+
+import mamujoco_tasks as mt
+from mamujoco_tasks import registry
+
+
+@pytest.fixture(scope="module")
+def nav():
+    env = mt.make("navigation-2", backend="native")  # discrete and continuous actions
+    return env, env.reset(jax.random.key(0))
+
+
+@pytest.fixture(scope="module")
+def jit_step(nav):
+    return jax.jit(nav[0].step)
+
+
+def test_unknown_task_name_suggests_close_ones():
+    with pytest.raises(ValueError, match=r"unknown task name 'navigaton-3'.*navigation-3"):
+        mt.make("navigaton-3")
+    with pytest.raises(ValueError, match="unknown task name 'navigation-99'"):
+        mt.make("navigation-99")
+    with pytest.raises(ValueError, match="unknown task name 'navigation-3-v7'"):
+        mt.make("navigation-3-v7")
+
+
+def test_bad_overrides_are_named():
+    with pytest.raises(ValueError, match=r"bad override 'episode_lenght' for task 'navigation-2-v0'.*episode_length"):
+        mt.make("navigation-2", episode_lenght=5)
+    with pytest.raises(ValueError, match="num_robots must be in 2..15, got 1"):
+        mt.make("navigation-2", num_robots=1)
+    with pytest.raises(ValueError, match="ctrl_dt"):
+        mt.make("navigation-2", ctrl_dt=0.015)  # not a whole number of 0.01 s physics steps
+    with pytest.raises(ValueError, match=r"backend must be one of \['mjx', 'native'\], got 'gpu'"):
+        mt.make("navigation-2", backend="gpu")
+
+
+@pytest.mark.parametrize(
+    "key",
+    [0, jnp.zeros(3, jnp.uint32), jax.random.split(jax.random.key(0), 2), "seed"],
+    ids=["int", "uint32[3]", "key-batch", "str"],
+)
+def test_bad_key(nav, key):
+    env, _ = nav
+    with pytest.raises(ValueError, match="^key: expected"):
+        env.reset(key)
+
+
+@pytest.mark.parametrize(
+    "actions, message",
+    [
+        (jnp.zeros(3, jnp.int32), r"actions: expected an int array of shape \(2,\).*got shape \(3,\)"),
+        (jnp.zeros((2, 1), jnp.int32), r"actions: expected an int array of shape \(2,\)"),
+        (jnp.zeros(2, bool), "actions: expected int32 or float32, got dtype bool"),
+        (jnp.zeros((2, 2), jnp.complex64), "actions: expected int32 or float32, got dtype complex64"),
+        (jnp.zeros((2, 3), jnp.float32), r"actions: expected a float array of shape \(2, 2\)"),
+        (jnp.array([0, 5], jnp.int32), r"actions must be integers in \[0, 5\), got \[5\] at positions \[\[1\]\]"),
+        (jnp.array([-1, 0], jnp.int32), r"actions must be integers in \[0, 5\), got \[-1\]"),
+        (jnp.array([[0.0, jnp.nan], [0.0, 0.0]]), "actions contain NaN or inf"),
+        (jnp.array([[0.0, 0.0], [jnp.inf, 0.0]]), "actions contain NaN or inf"),
+    ],
+    ids=["long", "2d", "bool", "complex", "cont-shape", "too-big", "negative", "nan", "inf"],
+)
+def test_bad_actions_eager(nav, actions, message):
+    env, state = nav
+    with pytest.raises(ValueError, match=message):
+        env.step(state, actions)
+
+
+def test_shape_and_dtype_errors_surface_at_trace_time_under_jit(jit_step, nav):
+    _, state = nav
+    with pytest.raises(ValueError, match=r"actions: expected an int array of shape \(2,\)"):
+        jit_step(state, jnp.zeros(3, jnp.int32))
+
+
+@pytest.mark.parametrize(
+    "actions, message",
+    [
+        (jnp.array([0, 7], jnp.int32), r"actions must be integers in \[0, 5\), got \[7\]"),
+        (jnp.array([[jnp.nan, 0.0], [0.0, 0.0]]), "actions contain NaN or inf"),
+    ],
+    ids=["too-big", "nan"],
+)
+def test_bad_action_values_raise_under_jit(jit_step, nav, actions, message):
+    """Values are unknown while tracing: a host callback checks them each
+    step and raises; the error reaches the caller with the reason in it."""
+    _, state = nav
+    with pytest.raises(Exception, match=message):
+        jax.block_until_ready(jit_step(state, actions))
+    ok = jit_step(state, jnp.array([1, 1], jnp.int32))  # and the compiled step still works
+    assert int(ok.step_count) == 1
+
+
+@pytest.mark.parametrize("task", ["coverage-2x1", "foraging-2"])
+def test_float_actions_on_a_discrete_only_task(task):
+    if task not in registry.ALIASES:
+        pytest.skip(f"{task} is not registered (its family is not in registry.TASKS yet)")
+    env = mt.make(task, backend="native")
+    state = env.reset(jax.random.key(0))
+    with pytest.raises(ValueError, match="this task takes discrete int32 actions"):
+        env.step(state, jnp.zeros((env.num_agents, 2), jnp.float32))
+    with pytest.raises(ValueError, match=rf"actions must be integers in \[0, {env.action_size}\)"):
+        env.step(state, jnp.full(env.num_agents, env.action_size, jnp.int32))
