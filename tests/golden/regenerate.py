@@ -44,7 +44,8 @@ ACTION_SEED_OFFSET = 1000
 """The actions of seed s come from `np.random.default_rng(1000 + s)`."""
 
 # Short replays spend nearly all their time compiling MJX; these XLA options
-# halve that and move results by float32 rounding only (2e-6 measured).
+# cut that by about a third (23 s -> 14 s on navigation-2) and move results by
+# float32 rounding only (2e-6 measured).
 _FAST_COMPILE = {"xla_backend_optimization_level": 0, "xla_llvm_disable_expensive_passes": True}
 
 
