@@ -73,6 +73,12 @@ def _raise_bad_actions(actions, num_actions):
     if a.dtype.kind == "f":
         if not np.all(np.isfinite(a)):
             raise ValueError("actions contain NaN or inf")
+        out = np.abs(a) > 1.0
+        if np.any(out):
+            raise ValueError(
+                f"continuous actions must lie in [-1, 1] (fractions of the actuator range), got "
+                f"{a[out].tolist()[:8]} at positions {np.argwhere(out).tolist()[:8]}"
+            )
         return
     bad = (a < 0) | (a >= num_actions)
     if np.any(bad):

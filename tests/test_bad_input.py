@@ -63,8 +63,9 @@ def test_bad_key(nav, key):
         (jnp.array([-1, 0], jnp.int32), r"actions must be integers in \[0, 5\), got \[-1\]"),
         (jnp.array([[0.0, jnp.nan], [0.0, 0.0]]), "actions contain NaN or inf"),
         (jnp.array([[0.0, 0.0], [jnp.inf, 0.0]]), "actions contain NaN or inf"),
+        (jnp.array([[0.0, 1.5], [0.0, 0.0]]), r"continuous actions must lie in \[-1, 1\].*got \[1.5\]"),
     ],
-    ids=["long", "2d", "bool", "complex", "cont-shape", "too-big", "negative", "nan", "inf"],
+    ids=["long", "2d", "bool", "complex", "cont-shape", "too-big", "negative", "nan", "inf", "cont-range"],
 )
 def test_bad_actions_eager(nav, actions, message):
     env, state = nav
