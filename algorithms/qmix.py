@@ -117,6 +117,20 @@ class Transition(NamedTuple):
     state: jax.Array  # [S] global state before the step
     next_state: jax.Array  # [S] pre-reset global state after the step
 
+    @classmethod
+    def zeros(cls, num_agents: int, obs_size: int, state_size: int) -> Transition:
+        """An all-zero transition: the shape example a replay buffer is made from."""
+        a, o, s = num_agents, obs_size, state_size
+        return cls(
+            obs=jnp.zeros((a, o)),
+            action=jnp.zeros((a,), jnp.int32),
+            reward=jnp.zeros((a,)),
+            terminated=jnp.zeros((), bool),
+            next_obs=jnp.zeros((a, o)),
+            state=jnp.zeros((s,)),
+            next_state=jnp.zeros((s,)),
+        )
+
 
 def team_reward(reward: jax.Array) -> jax.Array:
     """[..., A] -> [...]: the mean over agents (see the module docstring)."""
@@ -224,15 +238,7 @@ class QMIX:
             agent=self.agent_net.init(k_agent, jnp.zeros((a, o + a))),
             mixer=self.mixer.init(k_mixer, jnp.zeros((a,)), jnp.zeros((s,))),
         )
-        example = Transition(
-            obs=jnp.zeros((a, o)),
-            action=jnp.zeros((a,), jnp.int32),
-            reward=jnp.zeros((a,)),
-            terminated=jnp.zeros((), bool),
-            next_obs=jnp.zeros((a, o)),
-            state=jnp.zeros((s,)),
-            next_state=jnp.zeros((s,)),
-        )
+        example = Transition.zeros(a, o, s)
         return Runner(
             params=params,
             target=params,

@@ -306,15 +306,7 @@ class RPS:
             mixer=self.mixer.init(k_mixer, jnp.zeros((a,)), jnp.zeros((s,))),
             vae=self.vae.init(k_vae, jnp.eye(a), jnp.zeros((a, o)), jnp.zeros((a,), jnp.int32)),
         )
-        example = Transition(
-            obs=jnp.zeros((a, o)),
-            action=jnp.zeros((a,), jnp.int32),
-            reward=jnp.zeros((a,)),
-            terminated=jnp.zeros((), bool),
-            next_obs=jnp.zeros((a, o)),
-            state=jnp.zeros((s,)),
-            next_state=jnp.zeros((s,)),
-        )
+        example = Transition.zeros(a, o, s)
         z = jnp.zeros((), jnp.int32)
         return Runner(
             params=params,
