@@ -11,15 +11,8 @@ from mamujoco_tasks import registry
 
 
 def _scenes():
-    out = []
-    for family, small, mid in [
-        ("navigation", "navigation-2", "navigation-6"),
-        ("coverage", "coverage-2x2", "coverage-4x5"),
-        ("foraging", "foraging-2", "foraging-6"),
-    ]:
-        for name in (small, mid):
-            out.append(pytest.param(name, id=name))
-    return out
+    names = ["navigation-2", "navigation-6", "coverage-2x2", "coverage-4x5", "foraging-2", "foraging-6"]
+    return [pytest.param(name, id=name) for name in names]
 
 
 @pytest.mark.parametrize("name", _scenes())
