@@ -57,6 +57,21 @@ def chunk_runner(learner, runner_sharding: Any = None) -> Callable[[Any, int], t
 # -- evaluation --------------------------------------------------------------
 
 
+class RandomPolicy:
+    """Uniform random discrete actions through the Learner's policy interface
+    (`policy_init`/`act`), so `evaluate` measures the random baseline exactly
+    as it measures a trained policy."""
+
+    def __init__(self, env):
+        self.shape, self.n = (env.num_agents,), env.action_size
+
+    def policy_init(self, params, env_state, key):
+        return {}
+
+    def act(self, params, carry, env_state, key, greedy):
+        return jax.random.randint(key, self.shape, 0, self.n, dtype=jnp.int32), carry
+
+
 def evaluate(learner, params: Any, env, key: jax.Array, episodes: int) -> dict[str, jax.Array]:
     """Greedy episodes of the learner's policy on fresh instances of `env` (the
     unbatched task), all `episodes` at once (vmap over episodes, `lax.scan`

@@ -190,19 +190,6 @@ def test_smoke_losses_finite_and_params_change(env):
     assert carry.age.tolist() == [1, 1] and set(carry.subtask.tolist()) <= {0, 1}
 
 
-class _Random:
-    """Uniform random drive actions, evaluated through the same `common.evaluate`."""
-
-    def __init__(self, env):
-        self.env = env
-
-    def policy_init(self, params, env_state, key):
-        return {}
-
-    def act(self, params, carry, env_state, key, greedy):
-        return jax.random.randint(key, (self.env.num_agents,), 0, self.env.action_size), carry
-
-
 @pytest.mark.slow
 def test_learns_navigation_2():
     """Budget: 2000 iterations x 16 envs x 5 steps = 160k env steps (about 2-3 minutes on 2
@@ -221,6 +208,6 @@ def test_learns_navigation_2():
     params = jax.tree.map(lambda x: x[0], learner.policy_params(runner))
     key = eval_keys[0]
     trained = jax.jit(lambda p: common.evaluate(learner, p, env, key, 32))(params)["return"].mean()
-    random = jax.jit(lambda: common.evaluate(_Random(env), None, env, key, 32))()["return"].mean()
+    random = jax.jit(lambda: common.evaluate(common.RandomPolicy(env), None, env, key, 32))()["return"].mean()
     print(f"HMaAC greedy return {float(trained):.1f}, random {float(random):.1f}")
     assert trained > random + 100.0, (float(trained), float(random))

@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 
 import algorithms
-from algorithms import rps
+from algorithms import common, rps
 from mamujoco_tasks import make, registry
 from mamujoco_tasks.robots import RobotConfig
 from mamujoco_tasks.scene import SceneConfig
@@ -262,26 +262,6 @@ def test_smoke_vmapped_over_seeds():
 
 
 # -- learning ----------------------------------------------------------------------
-def _returns(env, act, key, episodes):
-    """Return (reward summed over agents and steps) of `episodes` fresh episodes
-    of `act(state, key) -> actions`."""
-
-    def episode(k):
-        k_reset, k_steps = jax.random.split(k)
-
-        def step(c, k):
-            state, ret = c
-            state = env.step(state, act(state, k))
-            return (state, ret + state.reward.sum()), None
-
-        (_, ret), _ = jax.lax.scan(
-            step, (env.reset(k_reset), 0.0), jax.random.split(k_steps, env.config.episode_length)
-        )
-        return ret
-
-    return jax.jit(jax.vmap(episode))(jax.random.split(key, episodes))
-
-
 LEARN = rps.Config(
     num_envs=16,
     rollout_len=4,
@@ -315,7 +295,7 @@ def test_rps_learns_small_foraging():
     assert int(runner.step) == 102_400 and bool(runner.assigned)
     params = learner.policy_params(runner)
     eval_key = jax.random.key(1234)
-    trained = _returns(env, lambda s, k: learner.act(params, {}, s, k, True)[0], eval_key, 64).mean()
-    random = _returns(env, lambda s, k: jax.random.randint(k, (2,), 0, env.action_size), eval_key, 64).mean()
+    trained = jax.jit(lambda p: common.evaluate(learner, p, env, eval_key, 64))(params)["return"].mean()
+    random = jax.jit(lambda: common.evaluate(common.RandomPolicy(env), None, env, eval_key, 64))()["return"].mean()
     print(f"greedy return {float(trained):.3f}, random {float(random):.3f}")
     assert float(trained) > float(random) + 0.3

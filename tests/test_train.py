@@ -344,19 +344,6 @@ def test_sharded_run_matches_one_device(uninterrupted, tmp_path):
 # -- IQL learns ------------------------------------------------------------------
 
 
-class RandomPolicy:
-    """Uniform random actions through the Learner's policy interface."""
-
-    def __init__(self, num_agents, num_actions):
-        self.shape, self.n = (num_agents,), num_actions
-
-    def policy_init(self, params, env_state, key):
-        return {}
-
-    def act(self, params, carry, env_state, key, greedy):
-        return jax.random.randint(key, self.shape, 0, self.n, dtype=jnp.int32), carry
-
-
 @pytest.mark.slow
 def test_iql_learns_navigation_2(tmp_path):
     # Seed 0, fixed before looking at results. Budget 50k env steps (16 envs),
@@ -383,7 +370,7 @@ def test_iql_learns_navigation_2(tmp_path):
     learned = float(result.eval["eval/return"][0])
     env = result.learner.env
     key = jax.random.fold_in(common.seed_keys([0])[1][0], result.iteration)  # the evaluation's own episodes
-    rand = jax.jit(lambda k: common.evaluate(RandomPolicy(env.num_agents, env.action_size), None, env, k, 64))(key)
+    rand = jax.jit(lambda k: common.evaluate(common.RandomPolicy(env), None, env, k, 64))(key)
     random_return = float(jnp.mean(rand["return"]))
     print(f"greedy {learned:.1f} vs random {random_return:.1f}")
     assert learned > random_return + 50, (learned, random_return)
