@@ -53,6 +53,7 @@ from mujoco import rollout
 
 import mamujoco_tasks as mt
 from mamujoco_tasks import registry
+from mamujoco_tasks.physics import rollout_chunk
 
 FAMILIES = ("navigation", "foraging", "coverage")
 COVERAGE_SENSORS = range(2, 6)
@@ -185,7 +186,8 @@ def _scan_steps(env, batch: int, steps: int):
 def _raw_limit(env, states, steps: int, seed: int):
     """A function timing one bare rollout of `batch x steps * n_substeps` physics
     steps of `env.mj_model` from `states`, on all cores, controls drawn within
-    the actuators' ranges and held for each agent step."""
+    the actuators' ranges and held for each agent step, in the native
+    backend's chunks."""
     m = env.mj_model
     nthread = os.cpu_count() or 1
     datas = [mujoco.MjData(m) for _ in range(nthread)]
@@ -201,7 +203,9 @@ def _raw_limit(env, states, steps: int, seed: int):
     ctrl = rng.uniform(lo, hi, (batch, steps, m.nu)).repeat(env.n_substeps, axis=1)
 
     def raw():
-        return pool.rollout(m, datas, init, ctrl, initial_warmstart=np.zeros((batch, m.nv)))
+        return pool.rollout(
+            m, datas, init, ctrl, initial_warmstart=np.zeros((batch, m.nv)), chunk_size=rollout_chunk(batch, nthread)
+        )
 
     raw()
     return raw

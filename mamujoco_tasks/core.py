@@ -53,7 +53,8 @@ class BaseConfig:
     episode_length: int = 100
     """Agent steps before truncation."""
     check_actions: bool = True
-    """Check action values inside jitted steps too (a host callback per step)."""
+    """Check action values inside jitted steps too (on the host, in the native physics
+    step's callback; one extra host call per step with MJX)."""
 
 
 def n_substeps(cfg: BaseConfig) -> int:
@@ -61,11 +62,6 @@ def n_substeps(cfg: BaseConfig) -> int:
     if n < 1 or abs(n - round(n)) > 1e-6:
         raise ValueError(f"ctrl_dt ({cfg.ctrl_dt}) must be a whole multiple of scene.sim_dt ({cfg.scene.sim_dt})")
     return int(round(n))
-
-
-def _checked_actions(actions, num_actions):
-    _raise_bad_actions(actions, num_actions)
-    return np.asarray(actions)
 
 
 def _raise_bad_actions(actions, num_actions):
@@ -176,9 +172,9 @@ class MultiAgentEnv:
         )
 
     def step(self, state: State, actions: jax.Array) -> State:
-        actions = self._check_actions(actions)
+        actions, check = self._check_actions(actions)
         ctrl, task = self._ctrl(state, actions)
-        ph = self.backend.step(state.physics, ctrl)
+        ph = self.backend.step(state.physics, ctrl, check)
         # A blow-up ends this episode only: keep the last good physics, flag it.
         failed = _physics_failed(state.physics, ph, self.config.ctrl_dt)
         ph = jax.tree.map(lambda new, old: jnp.where(failed, old, new), ph, state.physics)
@@ -202,7 +198,12 @@ class MultiAgentEnv:
             info={"physics_failure": failed},
         )
 
-    def _check_actions(self, actions) -> jax.Array:
+    def _check_actions(self, actions) -> tuple[jax.Array, physics_lib.Check | None]:
+        """Checks shape and dtype now; values now when they are concrete,
+        else returns the host check that the physics step runs (one host call
+        per batched step with the native backend's physics; a
+        `jax.debug.callback` would be unrolled into one call per env under
+        vmap, half the native throughput at batch 64, benchmarks/RESULTS.md)."""
         if not hasattr(actions, "shape") or not hasattr(actions, "dtype"):
             actions = jnp.asarray(actions)
         discrete_shape = (self.num_agents,)
@@ -228,19 +229,10 @@ class MultiAgentEnv:
             raise ValueError(f"actions: expected int32 or float32, got dtype {actions.dtype}")
         if isinstance(actions, jax.core.Tracer):
             if self.config.check_actions:
-                # One host check per (batched) step: jax.debug.callback would be
-                # unrolled into one call per env under vmap (half the native
-                # throughput at batch 64, benchmarks/RESULTS.md). Returning the
-                # actions keeps the check in the graph.
-                actions = jax.pure_callback(
-                    functools.partial(_checked_actions, num_actions=self.action_size),
-                    jax.ShapeDtypeStruct(actions.shape, actions.dtype),
-                    actions,
-                    vmap_method="broadcast_all",
-                )
-        else:
-            _raise_bad_actions(actions, self.action_size)
-        return jnp.asarray(actions)
+                return actions, (functools.partial(_raise_bad_actions, num_actions=self.action_size), actions)
+            return actions, None
+        _raise_bad_actions(actions, self.action_size)
+        return jnp.asarray(actions), None
 
 
 def _check_key(key) -> jax.Array:

@@ -26,7 +26,9 @@ two numbers from `mjx.Data.contact` (the pairs' fixed contact slots).
 from __future__ import annotations
 
 import copy
+import functools
 import os
+from collections.abc import Callable
 from typing import Protocol
 
 import jax
@@ -48,6 +50,11 @@ class Physics:
     sensordata: jax.Array  # [nsensordata]; contact sensors hold [found, dist]
 
 
+Check = tuple[Callable[[np.ndarray], None], jax.Array]
+"""`(fn, x)`: a host-side check that `step` runs on `x` (as numpy) before the
+physics; it raises to stop the step. Used for the action values."""
+
+
 class Backend(Protocol):
     name: str
     mj_model: mujoco.MjModel
@@ -55,7 +62,7 @@ class Backend(Protocol):
 
     def forward(self, physics: Physics) -> Physics: ...
 
-    def step(self, physics: Physics, ctrl: jax.Array) -> Physics: ...
+    def step(self, physics: Physics, ctrl: jax.Array, check: Check | None = None) -> Physics: ...
 
 
 def _contact_sensors(m: mujoco.MjModel) -> list[tuple[int, int, int, float]]:
@@ -144,7 +151,17 @@ class MjxBackend:
     def forward(self, physics: Physics) -> Physics:
         return self._readout(mjx.forward(self.mjx_model, self._to_data(physics)))
 
-    def step(self, physics: Physics, ctrl: jax.Array) -> Physics:
+    def step(self, physics: Physics, ctrl: jax.Array, check: Check | None = None) -> Physics:
+        if check is not None:
+            # One host call per (batched) step that passes the controls
+            # through, so the check stays in the graph.
+            ctrl = jax.pure_callback(
+                functools.partial(_checked_passthrough, check[0]),
+                jax.ShapeDtypeStruct(ctrl.shape, ctrl.dtype),
+                ctrl,
+                check[1],
+                vmap_method="broadcast_all",
+            )
         d = self._to_data(physics).replace(ctrl=ctrl)
 
         def substep(d, _):
@@ -152,6 +169,19 @@ class MjxBackend:
 
         d, _ = jax.lax.scan(substep, d, None, length=self.n_substeps)
         return self._readout(d)
+
+
+def rollout_chunk(nbatch: int, nthread: int) -> int:
+    """`mujoco.rollout`'s chunk size: two chunks per thread. Measured on
+    navigation-6-v1 with 2 threads (benchmarks/RESULTS.md): 7 % faster than
+    the default (`nbatch / (10 * nthread)`) at batch 64, 10 % at 16, the same
+    within noise at 256."""
+    return max(1, nbatch // (2 * nthread))
+
+
+def _checked_passthrough(check_fn, ctrl, x):
+    check_fn(x)
+    return np.asarray(ctrl)
 
 
 def _can_skip_early_sensors(m: mujoco.MjModel) -> bool:
@@ -184,82 +214,78 @@ class NativeBackend:
             self._quiet = copy.copy(mj_model)
             self._quiet.opt.disableflags |= mujoco.mjtDisableBit.mjDSBL_SENSOR
         m = mj_model
-        self._shapes = (
-            jax.ShapeDtypeStruct((), jnp.float32),
-            jax.ShapeDtypeStruct((m.nq,), jnp.float32),
-            jax.ShapeDtypeStruct((m.nv,), jnp.float32),
-            jax.ShapeDtypeStruct((m.na,), jnp.float32),
-            jax.ShapeDtypeStruct((m.nsensordata,), jnp.float32),
+        self._nstate = 1 + m.nq + m.nv + m.na
+
+    # The callback carries one packed float32 state `[time, qpos, qvel, act]`
+    # in and `[state, sensordata]` out: each array through `pure_callback`
+    # costs a conversion both ways (five in and five out cost about 0.08 ms
+    # more per batch-64 call than one, benchmarks/RESULTS.md).
+    def _pack(self, physics: Physics) -> jax.Array:
+        return jnp.concatenate([physics.time[None], physics.qpos, physics.qvel, physics.act]).astype(jnp.float32)
+
+    def _unpack(self, out: jax.Array) -> Physics:
+        m = self.mj_model
+        i = np.cumsum([1, m.nq, m.nv, m.na])
+        return Physics(
+            time=out[0], qpos=out[1 : i[1]], qvel=out[i[1] : i[2]], act=out[i[2] : i[3]], sensordata=out[i[3] :]
         )
 
-    def _split(self, state: np.ndarray, sensordata: np.ndarray, batch_shape) -> tuple:
-        m = self.mj_model
-        i = np.cumsum([1, m.nq, m.nv])
-        parts = (state[:, 0], state[:, 1 : i[1]], state[:, i[1] : i[2]], state[:, i[2] :], sensordata)
-        return tuple(np.asarray(p, np.float32).reshape(batch_shape + s.shape) for p, s in zip(parts, self._shapes))
+    def _out_shape(self) -> jax.ShapeDtypeStruct:
+        return jax.ShapeDtypeStruct((self._nstate + self.mj_model.nsensordata,), jnp.float32)
 
-    def _host_step(self, time, qpos, qvel, act, ctrl):
+    def _host_step(self, state, ctrl, actions=None, *, check_fn=None):
+        if check_fn is not None:
+            check_fn(actions)
         m = self.mj_model
-        batch_shape = np.shape(time)
+        batch_shape = np.shape(state)[:-1]
         nbatch = int(np.prod(batch_shape))
-        state = np.concatenate(
-            [np.reshape(np.asarray(x, np.float64), (nbatch, -1)) for x in (time, qpos, qvel, act)], axis=1
-        )
+        state = np.asarray(state, np.float64).reshape(nbatch, self._nstate)
         control = np.repeat(np.reshape(np.asarray(ctrl, np.float64), (nbatch, 1, m.nu)), self.n_substeps, axis=1)
         cold = np.zeros((nbatch, m.nv))
+        chunk = rollout_chunk(nbatch, self.nthread)
         if self._quiet is not None:
             before, _ = self._rollout.rollout(
-                self._quiet, self._datas, state, control[:, :-1], initial_warmstart=cold, skip_checks=False
+                self._quiet, self._datas, state, control[:, :-1], initial_warmstart=cold, chunk_size=chunk
             )
             state, control = before[:, -1], control[:, -1:]
         out_state, out_sens = self._rollout.rollout(
-            m,
-            self._datas,
-            state,
-            control,
-            initial_warmstart=cold,
-            skip_checks=False,
+            m, self._datas, state, control, initial_warmstart=cold, chunk_size=chunk
         )
-        return self._split(out_state[:, -1], out_sens[:, -1], batch_shape)
+        out = np.concatenate([out_state[:, -1], out_sens[:, -1]], axis=1).astype(np.float32)
+        return out.reshape(batch_shape + out.shape[-1:])
 
-    def _host_forward(self, time, qpos, qvel, act):
+    def _host_forward(self, state):
         # One rolled-out step records the sensors of its starting state (they
         # are computed before integration); the state itself is kept as given.
         m = self.mj_model
-        batch_shape = np.shape(time)
+        batch_shape = np.shape(state)[:-1]
         nbatch = int(np.prod(batch_shape))
-        state = np.concatenate(
-            [np.reshape(np.asarray(x, np.float64), (nbatch, -1)) for x in (time, qpos, qvel, act)], axis=1
-        )
+        state = np.asarray(state, np.float64).reshape(nbatch, self._nstate)
         _, sens = self._rollout.rollout(
-            m, self._datas, state, np.zeros((nbatch, 1, m.nu)), initial_warmstart=np.zeros((nbatch, m.nv))
+            m,
+            self._datas,
+            state,
+            np.zeros((nbatch, 1, m.nu)),
+            initial_warmstart=np.zeros((nbatch, m.nv)),
+            chunk_size=rollout_chunk(nbatch, self.nthread),
         )
-        return self._split(state, sens[:, 0], batch_shape)
+        out = np.concatenate([state, sens[:, 0]], axis=1).astype(np.float32)
+        return out.reshape(batch_shape + out.shape[-1:])
 
     def forward(self, physics: Physics) -> Physics:
-        out = jax.pure_callback(
-            self._host_forward,
-            self._shapes,
-            physics.time,
-            physics.qpos,
-            physics.qvel,
-            physics.act,
-            vmap_method="broadcast_all",
-        )
-        return Physics(*out)
+        out = jax.pure_callback(self._host_forward, self._out_shape(), self._pack(physics), vmap_method="broadcast_all")
+        return self._unpack(out)
 
-    def step(self, physics: Physics, ctrl: jax.Array) -> Physics:
-        out = jax.pure_callback(
-            self._host_step,
-            self._shapes,
-            physics.time,
-            physics.qpos,
-            physics.qvel,
-            physics.act,
-            ctrl.astype(jnp.float32),
-            vmap_method="broadcast_all",
-        )
-        return Physics(*out)
+    def step(self, physics: Physics, ctrl: jax.Array, check: Check | None = None) -> Physics:
+        args = (self._pack(physics), ctrl.astype(jnp.float32))
+        host = self._host_step
+        if check is not None:
+            # The check rides in the physics callback: one host round trip per
+            # step instead of two (0.27 ms of a 6.4 ms batch-64 navigation-6 step).
+            host = functools.partial(self._host_step, check_fn=check[0])
+            args += (check[1],)
+        out = jax.pure_callback(host, self._out_shape(), *args, vmap_method="broadcast_all")
+        return self._unpack(out)
 
 
 BACKENDS = {"mjx": MjxBackend, "native": NativeBackend}
