@@ -2,7 +2,8 @@
 normalised score over seeds first reaches a threshold.
 
     python benchmarks/time_to_competence.py --algos iql hmaac --task navigation-2 --threshold 0.7 --budget 400000
-    python benchmarks/time_to_competence.py --algos rps --task foraging-2 --threshold 0.5
+    python benchmarks/time_to_competence.py --algos rps --task foraging-small-2 --threshold 0.5
+    python benchmarks/time_to_competence.py --algos iql --config num_envs=64 updates_per_iteration=16
 
 Env steps per second alone can be bought with too few updates; this is what
 a user waits for. Each learner trains `--seeds` vmapped (its default Config,
@@ -17,6 +18,7 @@ bare batched env's rate at the learner's batch, measured in the same run.
 
 from __future__ import annotations
 
+import ast
 import os
 import sys
 import time
@@ -46,6 +48,18 @@ class Args:
     """Env steps per seed between evaluations."""
     seeds: tuple[int, ...] = field(default=(0, 1, 2, 3, 4))
     episodes: int = 32
+    config: tuple[str, ...] = ()
+    """Config overrides `field=value` (Python literals) for every learner in `--algos`."""
+
+
+def overrides(items: tuple[str, ...]) -> dict:
+    out = {}
+    for kv in items:
+        k, sep, v = kv.partition("=")
+        if not sep or not k:
+            raise SystemExit(f"--config: expected field=value, got {kv!r}")
+        out[k] = ast.literal_eval(v)
+    return out
 
 
 def bare_rate(env, num_envs: int, seeds: int) -> float:
@@ -69,7 +83,7 @@ def bare_rate(env, num_envs: int, seeds: int) -> float:
 def measure(algo: str, a: Args) -> dict:
     env = registry.make(a.task, backend="native")
     module = algorithms.get(algo)
-    learner = module.make_learner(module.Config(), env)
+    learner = module.make_learner(module.Config(**overrides(a.config)), env)
     init_keys, eval_keys = common.seed_keys(a.seeds)
     run = common.chunk_runner(learner)
     score = jax.jit(jax.vmap(lambda p, k: common.score_returns(learner, p, env, k, a.episodes)))
@@ -99,6 +113,7 @@ def measure(algo: str, a: Args) -> dict:
 def main(a: Args) -> None:
     print(f"# {' '.join(sys.argv)}")
     print(f"# {time.strftime('%Y-%m-%d %H:%M')}, load {os.getloadavg()[0]:.1f}, {registry.resolve(a.task)}")
+    print(f"# Config overrides: {overrides(a.config) or 'none'}")
     rows = [(algo, measure(algo, a)) for algo in a.algos]
     head = f"time to mean score {a.threshold} | env steps | best score (worst seed) | train env-steps/s"
     print(f"\n| algo | {head} | bare env-steps/s |")

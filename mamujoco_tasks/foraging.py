@@ -112,6 +112,22 @@ def default_config() -> ForagingConfig:
     return ForagingConfig()
 
 
+def config_small() -> ForagingConfig:
+    """A small scene that learns in minutes (`foraging-small-N-v1`): a 2 x 2 m
+    arena, every robot and item level 1 (any robot loads any item alone), 3
+    items in reach 0.4 m, fast robots (0.8 m/s), 50-step episodes. R-PS's
+    learning test and the time-to-competence benchmark run on it."""
+    return ForagingConfig(
+        scene=dataclasses.replace(scene.SceneConfig(), half_width=1.0),
+        max_level=1,
+        max_food_level=1,
+        num_food=3,
+        reach=0.4,
+        robot=dataclasses.replace(robots.RobotConfig(), max_wheel_speed=20.0),
+        episode_length=50,
+    )
+
+
 def config_v0() -> ForagingConfig:
     """v0, kept constructible so that numbers cited with `-v0` ids stay reproducible."""
     return ForagingConfig(scene=scene.SCENE_V0, food_cap_three_lowest=False)

@@ -58,6 +58,11 @@ TASKS = {
         for v, cfg in _FORAGE_VERSIONS.items()
         for n in _ROBOT_COUNTS
     },
+    # A small scene for quick learning checks (foraging.config_small).
+    **{
+        f"foraging-small-{n}-v1": functools.partial(foraging.Foraging, foraging.config_small, num_robots=n)
+        for n in range(2, 5)
+    },
     **{
         f"foraging-hetero-{n}-v1": functools.partial(
             foraging.Foraging, foraging.default_config, num_robots=n, team=teams.haulers_then_scouts(n)

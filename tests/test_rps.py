@@ -14,7 +14,6 @@ import pytest
 import algorithms
 from algorithms import common, kmeans, rps
 from mamujoco_tasks import make, registry
-from mamujoco_tasks.robots import RobotConfig
 from mamujoco_tasks.scene import SceneConfig
 
 
@@ -202,18 +201,7 @@ needs_foraging = pytest.mark.skipif(
     "foraging-2" not in registry.ALIASES, reason="foraging-N is not registered (mamujoco_tasks/foraging.py)"
 )
 
-# A small foraging scene: 2 x 2 m arena, every robot and item level 1 (any robot
-# loads any item alone), 3 items in reach 0.4 m, fast robots (0.8 m/s), 50 steps.
-SMALL_FORAGING = dict(
-    scene=SceneConfig(half_width=1.0),
-    max_level=1,
-    max_food_level=1,
-    num_food=3,
-    reach=0.4,
-    robot=RobotConfig(max_wheel_speed=20.0),
-    episode_length=50,
-    check_actions=False,
-)
+# The small foraging scene (foraging.config_small): every level 1, fast robots, 50 steps.
 SMOKE = rps.Config(
     num_envs=4,
     rollout_len=4,
@@ -237,7 +225,7 @@ def _all_moved(before, after) -> bool:
 
 @needs_foraging
 def test_smoke_vmapped_over_seeds():
-    env = make("foraging-3", backend="native", **dict(SMALL_FORAGING, episode_length=5))
+    env = make("foraging-small-3", backend="native", check_actions=False, episode_length=5)
     learner = rps.make_learner(SMOKE, env)
     runner = jax.jit(jax.vmap(learner.init))(jax.random.split(jax.random.key(0), 2))
     before = runner.params
@@ -293,7 +281,7 @@ def test_rps_learns_small_foraging():
     (0.44-0.50 here; a scripted drive-to-nearest-and-load policy gets 2.6) by 0.3.
     Measured: greedy 0.87, random 0.50 (deterministic on rerun); with the VAE
     loss summed per sample and the KL per agent: greedy 1.15, random 0.42."""
-    env = make("foraging-2", backend="native", **SMALL_FORAGING)
+    env = make("foraging-small-2", backend="native", check_actions=False)
     learner = rps.make_learner(LEARN, env)
     run = jax.jit(lambda r: jax.lax.scan(lambda r, _: learner.iterate(r), r, None, length=400))
     runner = jax.jit(learner.init)(jax.random.key(1))
@@ -313,7 +301,7 @@ needs_hetero = pytest.mark.skipif(
     "foraging-hetero-4" not in registry.ALIASES, reason="foraging-hetero-N is not registered (mamujoco_tasks/teams.py)"
 )
 
-# The small arena and food of SMALL_FORAGING; levels come from the robot types
+# The small arena and food of foraging-small-N; levels come from the robot types
 # (haulers 2, scouts 1), so max_level is 2, and each type keeps its own wheel speed.
 SMALL_HETERO = dict(
     scene=SceneConfig(half_width=1.0), max_level=2, num_food=3, reach=0.4, episode_length=50, check_actions=False

@@ -16,8 +16,6 @@ from flax import struct
 from algorithms import common
 from algorithms import scripted as reference
 from mamujoco_tasks import make, scripted, wrappers
-from mamujoco_tasks.robots import RobotConfig
-from mamujoco_tasks.scene import SceneConfig
 
 # -- the score on hand-worked numbers ----------------------------------------------
 
@@ -131,19 +129,6 @@ def test_assignments_hand_worked_and_brute_force():
 
 # -- each family: scripted well above random, on the same episodes --------------------------
 
-# tests/test_rps.py's small foraging scene: every level 1, fast robots, 50 steps.
-SMALL_FORAGING = dict(
-    scene=SceneConfig(half_width=1.0),
-    max_level=1,
-    max_food_level=1,
-    num_food=3,
-    reach=0.4,
-    robot=RobotConfig(max_wheel_speed=20.0),
-    episode_length=50,
-    check_actions=False,
-)
-
-
 def references(env, episodes):
     """(score_returns of the random policy as the learner, the scripted controller's evaluate)."""
     ctrl = scripted.controller(env)
@@ -182,7 +167,7 @@ def test_coverage_scripted_covers_more():
 
 
 def test_foraging_scripted_collects_food():
-    env = make("foraging-2", backend="native", **SMALL_FORAGING)
+    env = make("foraging-small-2", backend="native", check_actions=False)
     score, out = references(env, 8)
     assert out["food_collected/sum"].mean() >= 2, out["food_collected/sum"]
     assert score["scripted_return"] > score["random_return"] + 0.5, score

@@ -12,7 +12,7 @@ from mamujoco_tasks import registry
 
 def _scenes():
     names = ["navigation-2", "navigation-6", "coverage-2x2", "coverage-4x5", "foraging-2", "foraging-6"]
-    names += ["navigation-paper-2", "navigation-hetero-3", "foraging-hetero-3"]
+    names += ["navigation-paper-2", "navigation-hetero-3", "foraging-hetero-3", "foraging-small-2"]
     return [pytest.param(name, id=name) for name in names]
 
 
