@@ -18,6 +18,9 @@ Two levels, each with its own networks, optimisers and replay buffer:
   actor step takes the exact expectation over the agent's own 5 actions
   (see `expected_pg_loss`) rather than a Gumbel-softmax sample.
 
+`flat` is the ablation without the hierarchy (the low level alone on the
+env's reward).
+
 Parameter sharing: each of the four networks is one set of weights shared by
 all agents, told apart by an agent-id one-hot input (agents are homogeneous
 robots; this keeps the parameter count independent of N).
@@ -82,6 +85,10 @@ class Config:
     """Entropy bonus of the low-level actor loss (keeps its softmax from saturating early)."""
     max_grad_norm: float = 10.0
     """Global gradient-norm clip of every update."""
+    flat: bool = False
+    """Ablation without the hierarchy: the low level alone, trained on the
+    env's own per-agent reward with a zero goal input (a discrete MADDPG with
+    shared weights); the high level is neither consulted nor trained."""
 
 
 # -- the losses, as pure functions (tested on hand-worked values) -----------
@@ -295,8 +302,12 @@ class HMaAC:
         due = self._due(env_state, carry)
         return PolicyCarry(jnp.where(due, pick, carry.subtask), jnp.where(due, 0, carry.age)), due
 
-    def _low_act(self, low_actor, env_state, subtask, key, greedy):
+    def _goal(self, env_state, subtask):
         goal = self.env.subtask_obs(env_state, subtask)
+        return jnp.zeros_like(goal) if self.config.flat else goal
+
+    def _low_act(self, low_actor, env_state, subtask, key, greedy):
+        goal = self._goal(env_state, subtask)
         logits = self.low_actor.apply(low_actor, self._low_actor_in(env_state.obs, goal))
         k_s, k_e, k_u = jax.random.split(key, 3)
         sample = jax.random.categorical(k_s, logits)
@@ -397,10 +408,10 @@ class HMaAC:
             obs=env_state.obs,
             goal=goal,
             action=actions,
-            reward=jax.vmap(env.intrinsic_reward)(env_state, final, policy.subtask),
+            reward=next_state.reward if cfg.flat else jax.vmap(env.intrinsic_reward)(env_state, final, policy.subtask),
             next_state=final_gstate,
             next_obs=final.obs,
-            next_goal=jax.vmap(env.subtask_obs)(final, policy.subtask),
+            next_goal=jax.vmap(self._goal)(final, policy.subtask),
             terminated=terminated,
         )
         carry = (next_state, HighCarry(policy, start_state, ret, disc))
@@ -542,10 +553,12 @@ class HMaAC:
         def update(carry, keys):
             params, opt = carry
             k_hs, k_hu, k_ls = keys
-            batch = replay.sample(high_buffer, k_hs, cfg.batch_size)
-            new_p, new_o, high_m = self._high_update(params, opt, batch, k_hu)
-            ready = high_buffer.size >= cfg.batch_size
-            params, opt = gated(ready, new_p, params), gated(ready, new_o, opt)
+            high_m = {}
+            if not cfg.flat:
+                batch = replay.sample(high_buffer, k_hs, cfg.batch_size)
+                new_p, new_o, high_m = self._high_update(params, opt, batch, k_hu)
+                ready = high_buffer.size >= cfg.batch_size
+                params, opt = gated(ready, new_p, params), gated(ready, new_o, opt)
             new_p, new_o, low_m = self._low_update(params, opt, replay.sample(low_buffer, k_ls, cfg.batch_size))
             ready = low_buffer.size >= cfg.batch_size
             params, opt = gated(ready, new_p, params), gated(ready, new_o, opt)

@@ -222,8 +222,7 @@ PRESETS = {
             Variant("hmaac", "hmaac"),  # c = 10, the default high_level_period
             Variant("hmaac-c5", "hmaac", (("high_level_period", 5),)),
             Variant("hmaac-c20", "hmaac", (("high_level_period", 20),)),
-            # The low level alone on the external reward: hmaac.Config has no
-            # such switch yet (the variant shows as missing until it does).
+            # The low level alone on the env's reward (hmaac.Config.flat).
             Variant("hmaac-flat", "hmaac", (("flat", True),)),
         ),
         cpu_steps=440_000,

@@ -72,11 +72,11 @@ class _NoSubtasks:  # a task class without the sub-task interface
 def test_statuses_of_runs_that_cannot_be_made(monkeypatch):
     assert launch.precheck(_spec(Variant("nonesuch", "nonesuch"))) == "missing"
     assert launch.precheck(_spec(Variant("iql", "iql"))) is None
-    flat = launch.precheck(_spec(PRESETS["ablate-hmaac"].variant("hmaac-flat")))
-    assert flat == "missing: hmaac.Config has no field 'flat'"
+    assert launch.precheck(_spec(PRESETS["ablate-hmaac"].variant("hmaac-flat"))) is None
+    odd = launch.precheck(_spec(Variant("hmaac-odd", "hmaac", (("nonesuch_field", 1),))))
+    assert odd == "missing: hmaac.Config has no field 'nonesuch_field'"
     hitmac = _spec(Variant("hitmac", "hitmac"))
-    # navigation has sub-tasks: hitmac is missing until it is written
-    assert launch.precheck(hitmac) == (None if "hitmac" in algorithms.ALGORITHMS else "missing")
+    assert launch.precheck(hitmac) is None  # navigation has sub-tasks
     monkeypatch.setitem(registry.TASKS, hitmac.task, functools.partial(_NoSubtasks))
     assert launch.precheck(hitmac) == "not defined for this task"
 

@@ -191,6 +191,26 @@ def test_smoke_losses_finite_and_params_change(env):
     assert carry.age.tolist() == [1, 1] and set(carry.subtask.tolist()) <= {0, 1}
 
 
+def test_flat_ablation_trains_the_low_level_on_the_env_reward(env):
+    cfg = hmaac.Config(num_envs=4, rollout_steps=5, batch_size=16, buffer_size=200, lr=1e-3, flat=True)
+    learner = hmaac.make_learner(cfg, env)
+    runner0 = jax.jit(learner.init)(jax.random.key(0))
+    iterate = jax.jit(learner.iterate)
+    runner = runner0
+    for _ in range(4):
+        runner, metrics = iterate(runner)
+    assert "train/high_critic_loss" not in metrics and np.isfinite(metrics["train/low_critic_loss"])
+    for name, moves in (("high_actor", False), ("high_critic", False), ("low_actor", True), ("low_critic", True)):
+        before, after = getattr(runner0.params, name), getattr(runner.params, name)
+        moved = max(float(jnp.abs(a - b).max()) for a, b in zip(jax.tree.leaves(after), jax.tree.leaves(before)))
+        assert (moved > 0) == moves, name
+    lb = runner.low_buffer
+    # no goal reaches the low level, and its reward is the env's (navigation's distance
+    # penalty: negative, where the intrinsic reward of eqs. 1-2 would be a progress term)
+    assert not lb.data.goal[:80].any() and not lb.data.next_goal[:80].any()
+    assert float(lb.data.reward[:80].max()) < 0
+
+
 @pytest.mark.slow
 @pytest.mark.xfail(
     strict=True,
