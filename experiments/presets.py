@@ -83,22 +83,10 @@ class Preset:
 NAV_ALGOS = ("iql", "coma", "qmix", "mappo", "hmaac")
 COV_ALGOS = ("hitmac", "qmix", "coma", "mappo", "iql", "hmaac")
 FORAGE_ALGOS = ("rps", "maac")
-# Foraging rewards are small and sparse; the value learners need them scaled
-# up to learn within a CPU budget (algorithms/qmix.py, Config.reward_scale).
-FORAGE_SCALE = (("reward_scale", 10.0),)
-FORAGE_OVERRIDES = {"rps": FORAGE_SCALE, "qmix": FORAGE_SCALE}
-
-# R-PS minus its roles is QMIX with every shared setting equal: R-PS's Config
-# extends QMIX's, so the QMIX variant takes the overrides of the fields they share.
-_QMIX_FIELDS = (
-    "num_envs rollout_len updates_per_iteration lr gamma buffer_size batch_size learning_starts hidden "
-    "mixer_embed mixer_hyper_hidden eps_start eps_end eps_decay_steps target_update_interval tau "
-    "max_grad_norm reward_scale"
-).split()
-
-
-def _shared_with_qmix(overrides: tuple[tuple[str, object], ...]) -> tuple[tuple[str, object], ...]:
-    return tuple((k, v) for k, v in overrides if k in _QMIX_FIELDS)
+# Every variant runs its learner's Config defaults: no preset gives one
+# learner a setting (a reward scale, an update ratio) the others do not get
+# (experiments/TUNING.md). R-PS minus its roles is QMIX at the defaults R-PS's
+# Config inherits from QMIX's, so every shared setting is equal.
 
 
 # Measured training rates on the project's 2-core CPU machine (native
@@ -176,7 +164,7 @@ PRESETS = {
     "forage-scale": Preset(
         "Fig. 11",
         tuple(f"foraging-{n}" for n in range(7, 16)),
-        variants(*FORAGE_ALGOS, overrides=FORAGE_OVERRIDES),
+        variants(*FORAGE_ALGOS),
         cpu_steps=30_000,
         proposed="rps",
         measure="food_per_100",
@@ -185,7 +173,7 @@ PRESETS = {
     "forage-time": Preset(
         "Fig. 12",
         tuple(f"foraging-{n}" for n in (6, 9, 12, 15)),
-        variants(*FORAGE_ALGOS, overrides=FORAGE_OVERRIDES),
+        variants(*FORAGE_ALGOS),
         # Enough training to pass R-PS's pre-training (20k env steps) with a
         # filled buffer, so the timed update is the one it runs from then on.
         cpu_steps=30_000,
@@ -196,7 +184,7 @@ PRESETS = {
     "forage-curves": Preset(
         "Fig. 13",
         tuple(f"foraging-{n}" for n in (6, 8, 10, 12)),
-        variants(*FORAGE_ALGOS, overrides=FORAGE_OVERRIDES),
+        variants(*FORAGE_ALGOS),
         cpu_steps=130_000,
         proposed="rps",
         # The paper's rounds are 100 steps (section 4.2.3); the task's default is 200.
@@ -207,10 +195,10 @@ PRESETS = {
         "ablation",
         ("foraging-10",),
         (
-            Variant("rps", "rps", FORAGE_SCALE),
-            Variant("rps-no-roles", "qmix", _shared_with_qmix(FORAGE_SCALE)),
-            Variant("rps-no-intrinsic", "rps", (*FORAGE_SCALE, ("alpha", 0.0))),
-            Variant("rps-no-l1", "rps", (*FORAGE_SCALE, ("l1_coef", 0.0))),
+            Variant("rps", "rps"),
+            Variant("rps-no-roles", "qmix"),
+            Variant("rps-no-intrinsic", "rps", (("alpha", 0.0),)),
+            Variant("rps-no-l1", "rps", (("l1_coef", 0.0),)),
         ),
         cpu_steps=240_000,
         proposed="rps",

@@ -52,7 +52,10 @@ def test_rps_without_roles_is_qmix_with_the_shared_settings():
     # every QMIX field equal between the two (R-PS's Config extends QMIX's)
     for f in dataclasses.fields(qmix.Config):
         assert getattr(q, f.name) == getattr(r, f.name), f.name
-    assert set(presets._QMIX_FIELDS) == {f.name for f in dataclasses.fields(qmix.Config)}
+    # and no learner gets a preset-only setting the others do not
+    for name, preset in PRESETS.items():
+        for v in preset.variants:
+            assert set(dict(v.overrides)) <= {"alpha", "l1_coef", "high_level_period", "flat"}, (name, v)
     assert dict(p.variant("rps-no-l1").overrides)["l1_coef"] == 0.0
     assert dict(p.variant("rps-no-intrinsic").overrides)["alpha"] == 0.0
 
