@@ -180,6 +180,11 @@ class MultiAgentEnv:
         ph = jax.tree.map(lambda new, old: jnp.where(failed, old, new), ph, state.physics)
         key, step_key = jax.random.split(state.key)
         task, reward, metrics, terminated = self._task_step(state, ph, task, actions, step_key)
+        # The observation of the stepped task, before the rollback below: the
+        # reward hook computed the same quantities (coverage's occlusion rays,
+        # the robots' distances), and XLA shares them only when both see the
+        # same task. On a failed step it is the last state's own observation.
+        obs = jnp.where(failed, state.obs, self._obs(ph, task))
         # ... and the task with it (targets, food, pan targets), so the flagged
         # last state is the consistent pre-step one.
         task = jax.tree.map(lambda new, old: jnp.where(failed, old, new), task, state.task)
@@ -188,7 +193,7 @@ class MultiAgentEnv:
         return state.replace(
             physics=ph,
             task=task,
-            obs=self._obs(ph, task),
+            obs=obs,
             reward=reward.astype(jnp.float32),
             terminated=jnp.logical_or(terminated, failed),
             truncated=step_count >= self.config.episode_length,
