@@ -43,15 +43,29 @@ Networks follow the reference's MLP: LayerNorm on the input, ReLU hidden
 layers each followed by LayerNorm, orthogonal initialisation (gain sqrt 2;
 0.01 on the policy's output layer, 1 on the value's), zero biases.
 
-The policy is feed-forward, so `policy_init` returns an empty carry. A
-recurrent policy (the reference's rMAPPO: a GRU over the observation
-history) would return its hidden state there, store the hidden state of each
-step in `Transition`, and replay the minibatches as sequence chunks.
+`recurrent` (off by default) gives actor and critic the reference's rMAPPO
+form (`use_recurrent_policy`): the same MLP, then a GRU over the agent's
+input history (each agent's own hidden state, weights shared), LayerNorm,
+and the output layer, for partially observable tasks. The hidden states live
+in the `Runner` ([num_envs, A, rnn_hidden] each), are carried through the
+rollout, stored at each step (the state entering it) and zeroed where an
+episode starts. The critic's bootstrap value at a truncation continues its
+hidden state on the pre-reset input. The update cuts each (env, agent)'s
+rollout, the rollouts laid end to end, into chunks of `data_chunk_length`
+steps (the reference's recurrent generator), starts each chunk, and each
+(env, agent) rollout a chunk crosses into, from the stored hidden state
+(truncated backpropagation through time within the chunk), zeroes it at
+episode starts as the rollout did, and draws the minibatches from the
+chunks. With unchanged parameters the unroll reproduces the rollout's
+log-probs and values, so the first ratio is 1. `policy_init` returns the
+actor's hidden state `{"actor_h": [A, rnn_hidden]}` (zeros), `act` carries
+it on; the feed-forward policy's carry is empty.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 from collections.abc import Sequence
 from typing import Literal, NamedTuple
@@ -109,7 +123,16 @@ class Config:
     hidden: tuple[int, ...] = (64, 64)
     """Hidden widths of actor and critic (reference: hidden_size 64, layer_N 1: two layers)."""
     layer_norm: bool = True
-    """LayerNorm on the input and after each hidden layer (reference: use_feature_normalization)."""
+    """LayerNorm on the input and after each hidden layer (reference: use_feature_normalization),
+    and on the GRU's output when recurrent (the reference's RNNLayer)."""
+    recurrent: bool = False
+    """A GRU after the MLP of actor and critic, over each agent's input history (reference:
+    use_recurrent_policy, the rMAPPO of its MPE scripts); off: the feed-forward networks."""
+    rnn_hidden: int = 64
+    """GRU width of actor and critic when recurrent (reference: hidden_size 64, recurrent_N 1)."""
+    data_chunk_length: int = 10
+    """Steps per training chunk when recurrent: backpropagation through time runs within a chunk,
+    which starts from the hidden state stored at its first step (reference: data_chunk_length 10)."""
 
 
 def validate(config: Config, env) -> None:
@@ -145,6 +168,21 @@ def validate(config: Config, env) -> None:
             f"num_minibatches ({config.num_minibatches}) must divide num_envs * rollout_len * num_agents "
             f"(= {samples}, the samples of one iteration)"
         )
+    for name in ("rnn_hidden", "data_chunk_length"):
+        if getattr(config, name) < 1:
+            raise ValueError(f"{name} must be >= 1, got {getattr(config, name)}")
+    if config.recurrent:
+        if samples % config.data_chunk_length:
+            raise ValueError(
+                f"data_chunk_length ({config.data_chunk_length}) must divide num_envs * rollout_len * "
+                f"num_agents (= {samples}, the steps of one iteration cut into chunks)"
+            )
+        chunks = samples // config.data_chunk_length
+        if chunks % config.num_minibatches:
+            raise ValueError(
+                f"num_minibatches ({config.num_minibatches}) must divide the {chunks} chunks of one iteration "
+                f"(num_envs * rollout_len * num_agents / data_chunk_length)"
+            )
 
 
 # -- the losses, as pure functions (tested on hand-worked values) -----------
@@ -195,6 +233,22 @@ def gae(reward, value, next_value, terminated, done, gamma, lam):
 
     _, adv = jax.lax.scan(back, jnp.zeros_like(reward[0]), (reward, value, next_value, term, cont), reverse=True)
     return adv, adv + value
+
+
+def unroll(cell, stored, inputs, start, restart):
+    """`cell(h, x) -> (h, y)` over time-major sequences: `stored [L, B, H]` the hidden states
+    stored at collection, `inputs [L, B, ...]`, `start` and `restart [L, B]` bool; returns
+    `y [L, B, ...]`. The state entering step t is `stored[t]` where `restart[t]` (a chunk's first
+    step), zero where `start[t]` (an episode begins: the reference's masks), else the state the
+    cell returned at t - 1; gradients flow through the chain, not into the stored states."""
+
+    def step(h, x):
+        h_stored, inp, s, r = x
+        h = jnp.where(r[..., None], h_stored, jnp.where(s[..., None], 0.0, h))
+        return cell(h, inp)
+
+    _, y = jax.lax.scan(step, jnp.zeros_like(stored[0]), (stored, inputs, start, restart))
+    return y
 
 
 class ValueNorm(struct.PyTreeNode):
@@ -253,7 +307,36 @@ class PPONet(nn.Module):
         return nn.Dense(self.out, kernel_init=nn.initializers.orthogonal(self.out_gain))(x)
 
 
+class RecurrentPPONet(nn.Module):
+    """The reference's recurrent actor/critic (R_Actor, R_Critic): the MLP of `PPONet`, a GRU
+    (orthogonal weights, zero biases), LayerNorm on its output, the output layer.
+    `(h [..., rnn_hidden], x [..., D]) -> (h', out [..., out])`."""
+
+    features: Sequence[int]
+    rnn_hidden: int
+    out: int
+    out_gain: float
+    layer_norm: bool = True
+
+    @nn.compact
+    def __call__(self, h, x):
+        norm = (lambda y: nn.LayerNorm(epsilon=1e-5)(y)) if self.layer_norm else (lambda y: y)
+        x = norm(x)
+        for f in self.features:
+            x = norm(nn.relu(nn.Dense(f, kernel_init=nn.initializers.orthogonal(math.sqrt(2.0)))(x)))
+        orth = nn.initializers.orthogonal()
+        h, y = nn.GRUCell(self.rnn_hidden, kernel_init=orth, recurrent_kernel_init=orth)(h, x)
+        return h, nn.Dense(self.out, kernel_init=nn.initializers.orthogonal(self.out_gain))(norm(y))
+
+
 # -- carries -----------------------------------------------------------------
+
+
+class Hidden(NamedTuple):
+    """GRU states of the recurrent actor and critic, one per env and agent."""
+
+    actor: jax.Array  # [..., A, rnn_hidden]
+    critic: jax.Array  # [..., A, rnn_hidden]
 
 
 class Transition(NamedTuple):
@@ -268,10 +351,12 @@ class Transition(NamedTuple):
     reward: jax.Array  # [A]
     terminated: jax.Array  # [] bool: no bootstrap
     done: jax.Array  # [] bool: terminated or truncated, ends the GAE recursion
+    hidden: Hidden | None = None  # [A, rnn_hidden] each: the GRU states entering this step (recurrent)
 
 
 class Sample(NamedTuple):
-    """One agent's training sample (leading [N] axis, N = T E A)."""
+    """One agent's training sample (leading [N] axis, N = T E A); recurrent: one chunk of
+    `data_chunk_length` steps (leading [C, L] axes, C = T E A / L)."""
 
     actor_in: jax.Array
     value_in: jax.Array
@@ -280,6 +365,9 @@ class Sample(NamedTuple):
     value: jax.Array  # normalised, for the value clip
     advantage: jax.Array  # normalised over the batch
     target: jax.Array  # normalised return
+    hidden: Hidden | None = None  # [C, L, rnn_hidden] each: the stored GRU states
+    start: jax.Array | None = None  # [C, L] bool: an episode begins (the state is zeroed)
+    restart: jax.Array | None = None  # [C, L] bool: the unroll takes the stored state
 
 
 @struct.dataclass
@@ -302,6 +390,7 @@ class Runner:
     env_state: core.State  # batched: leading [num_envs] axis
     key: jax.Array
     step: jax.Array  # [] int32 env steps so far (summed over the batch)
+    hidden: Hidden | None = None  # recurrent: [num_envs, A, rnn_hidden] each, for env_state's obs
 
 
 class MAPPO:
@@ -314,8 +403,12 @@ class MAPPO:
         self.benv = wrappers.batched(env, config.num_envs)
         self.num_agents = env.num_agents
         self.steps_per_iteration = config.num_envs * config.rollout_len
-        self.actor = PPONet(config.hidden, env.action_size, out_gain=0.01, layer_norm=config.layer_norm)
-        self.critic = PPONet(config.hidden, 1, out_gain=1.0, layer_norm=config.layer_norm)
+        if config.recurrent:
+            net = functools.partial(RecurrentPPONet, config.hidden, config.rnn_hidden, layer_norm=config.layer_norm)
+        else:
+            net = functools.partial(PPONet, config.hidden, layer_norm=config.layer_norm)
+        self.actor = net(env.action_size, out_gain=0.01)
+        self.critic = net(1, out_gain=1.0)
         tx = optax.chain(optax.clip_by_global_norm(config.max_grad_norm), optax.adam(config.lr, eps=config.adam_eps))
         self.actor_tx = self.critic_tx = tx
 
@@ -343,19 +436,47 @@ class MAPPO:
         return jax.vmap(self.env.global_state)(env_state)
 
     def logits(self, actor_params, actor_in: jax.Array) -> jax.Array:
+        """Logits `[..., action_size]` of the feed-forward actor."""
         return self.actor.apply(actor_params, actor_in)
 
     def value(self, critic_params, value_in: jax.Array) -> jax.Array:
-        """Normalised values `[...]` of inputs `[..., V]`."""
+        """Normalised values `[...]` of inputs `[..., V]` (the feed-forward critic)."""
         return self.critic.apply(critic_params, value_in)[..., 0]
+
+    def _actor_step(self, actor_params, h, actor_in):
+        """`(h', logits)`; h is None (and stays None) for the feed-forward actor."""
+        if h is None:
+            return None, self.logits(actor_params, actor_in)
+        return self.actor.apply(actor_params, h, actor_in)
+
+    def _critic_step(self, critic_params, h, value_in):
+        """`(h', normalised value)`; h is None for the feed-forward critic."""
+        if h is None:
+            return None, self.value(critic_params, value_in)
+        h, v = self.critic.apply(critic_params, h, value_in)
+        return h, v[..., 0]
+
+    def zero_hidden(self, batch_shape: tuple[int, ...] = ()) -> Hidden | None:
+        """The hidden states at an episode's start, `[*batch_shape, A, rnn_hidden]` each; None
+        for the feed-forward networks."""
+        if not self.config.recurrent:
+            return None
+        z = jnp.zeros(batch_shape + (self.num_agents, self.config.rnn_hidden), jnp.float32)
+        return Hidden(actor=z, critic=z)
 
     # -- Learner protocol ----------------------------------------------------
     def init(self, key: jax.Array) -> Runner:
         k_actor, k_critic, k_env, key = jax.random.split(key, 4)
         env_state = self.benv.reset(k_env)
         one = jax.tree.map(lambda x: x[:1], env_state)
-        actor = self.actor.init(k_actor, self.actor_inputs(one.obs))
-        critic = self.critic.init(k_critic, self.value_inputs(one.obs, self._global_states(one)))
+        actor_in, value_in = self.actor_inputs(one.obs), self.value_inputs(one.obs, self._global_states(one))
+        hidden = self.zero_hidden((self.config.num_envs,))
+        if hidden is None:
+            actor = self.actor.init(k_actor, actor_in)
+            critic = self.critic.init(k_critic, value_in)
+        else:
+            actor = self.actor.init(k_actor, hidden.actor[:1], actor_in)
+            critic = self.critic.init(k_critic, hidden.critic[:1], value_in)
         params = Params(actor=actor, critic=critic)
         return Runner(
             params=params,
@@ -364,46 +485,130 @@ class MAPPO:
             env_state=env_state,
             key=key,
             step=jnp.zeros((), jnp.int32),
+            hidden=hidden,
         )
 
-    def _collect_step(self, params: Params, env_state, key):
+    def _collect_step(self, params: Params, carry, key):
+        env_state, hidden = carry
         actor_in = self.actor_inputs(env_state.obs)  # [E, A, O + A]
         value_in = self.value_inputs(env_state.obs, self._global_states(env_state))
-        logp_all = jax.nn.log_softmax(self.logits(params.actor, actor_in))
+        actor_h, logits = self._actor_step(params.actor, None if hidden is None else hidden.actor, actor_in)
+        critic_h, value = self._critic_step(params.critic, None if hidden is None else hidden.critic, value_in)
+        logp_all = jax.nn.log_softmax(logits)
         action = jax.random.categorical(key, logp_all).astype(jnp.int32)  # [E, A]
         nxt = self.benv.step(env_state, action)
         gs_next = None if self.config.value_input == "local" else nxt.info["final_global_state"]
+        # The pre-reset state continues this step's critic state: V of the state reached.
+        _, next_value = self._critic_step(params.critic, critic_h, self.value_inputs(nxt.info["final_obs"], gs_next))
         tr = Transition(
             actor_in=actor_in,
             value_in=value_in,
             action=action,
             log_prob=jnp.take_along_axis(logp_all, action[..., None], axis=-1)[..., 0],
-            value=self.value(params.critic, value_in),
-            next_value=self.value(params.critic, self.value_inputs(nxt.info["final_obs"], gs_next)),
+            value=value,
+            next_value=next_value,
             reward=nxt.reward,
             terminated=nxt.terminated,
             done=nxt.done,
+            hidden=hidden,
         )
-        return nxt, tr
+        if hidden is not None:  # a new episode starts where this one ended: its states from zero
+            keep = ~nxt.done[:, None, None]
+            hidden = Hidden(actor=jnp.where(keep, actor_h, 0.0), critic=jnp.where(keep, critic_h, 0.0))
+        return (nxt, hidden), tr
 
-    def collect(self, params: Params, env_state, key: jax.Array) -> tuple[core.State, Transition]:
+    def rollout(self, params: Params, env_state, hidden: Hidden | None, key: jax.Array):
+        """`((env_state, hidden), transitions [rollout_len, num_envs, ...])`."""
+
+        def step(carry, k):
+            return self._collect_step(params, carry, k)
+
+        return jax.lax.scan(step, (env_state, hidden), jax.random.split(key, self.config.rollout_len))
+
+    def collect(
+        self, params: Params, env_state, key: jax.Array, hidden: Hidden | None = None
+    ) -> tuple[core.State, Transition]:
         """`rollout_len` steps of the sampling policy in the batched env: the final env state and
-        the transitions, `[rollout_len, num_envs, ...]`."""
+        the transitions, `[rollout_len, num_envs, ...]`. Recurrent: from the hidden states
+        `hidden` (default: zeros, as at episode starts)."""
+        if hidden is None:
+            hidden = self.zero_hidden((self.config.num_envs,))
+        (env_state, _), traj = self.rollout(params, env_state, hidden, key)
+        return env_state, traj
 
-        def step(env_state, k):
-            return self._collect_step(params, env_state, k)
+    def samples(self, traj: Transition, advantage: jax.Array, target: jax.Array) -> Sample:
+        """The training samples of one rollout (`traj [T, E, ...]`, `advantage`, `target [T, E, A]`):
+        one per agent and step, `[T E A, ...]`; recurrent: chunks `[T E A / L, L, ...]` of
+        `L = data_chunk_length` consecutive steps of each (env, agent)'s rollout, the rollouts
+        end to end (the reference's recurrent generator), with the stored hidden states, the
+        episode starts, and where the unroll takes the stored state (each chunk's first step
+        and each rollout's first step)."""
+        c = self.config
+        if not c.recurrent:
 
-        return jax.lax.scan(step, env_state, jax.random.split(key, self.config.rollout_len))
+            def flat(x):
+                return x.reshape((-1,) + x.shape[3:])
+
+            return Sample(
+                actor_in=flat(traj.actor_in),
+                value_in=flat(traj.value_in),
+                action=flat(traj.action),
+                log_prob=flat(traj.log_prob),
+                value=flat(traj.value),
+                advantage=flat(advantage),
+                target=flat(target),
+            )
+
+        def chunks(x):  # [T, E, A, ...] -> [E, A, T, ...] -> [C, L, ...]
+            x = jnp.moveaxis(x, 0, 2)
+            return x.reshape((-1, c.data_chunk_length) + x.shape[3:])
+
+        shape = traj.action.shape  # [T, E, A]
+        # An episode starts at step t where step t - 1 ended one; the first step of the rollout
+        # takes its stored state (zeroed at collection if it began an episode).
+        start = jnp.concatenate([jnp.zeros_like(traj.done[:1]), traj.done[:-1]])
+        start = jnp.broadcast_to(start[..., None], shape)
+        restart = jnp.broadcast_to((jnp.arange(shape[0]) == 0)[:, None, None], shape)
+        return Sample(
+            actor_in=chunks(traj.actor_in),
+            value_in=chunks(traj.value_in),
+            action=chunks(traj.action),
+            log_prob=chunks(traj.log_prob),
+            value=chunks(traj.value),
+            advantage=chunks(advantage),
+            target=chunks(target),
+            hidden=jax.tree.map(chunks, traj.hidden),
+            start=chunks(start),
+            restart=chunks(restart).at[:, 0].set(True),
+        )
+
+    def outputs(self, params: Params, batch: Sample) -> tuple[jax.Array, jax.Array]:
+        """`(logits, normalised values)` of a batch of samples; recurrent: of chunks, each unrolled
+        from its stored hidden states (`unroll`)."""
+        if batch.hidden is None:
+            return self.logits(params.actor, batch.actor_in), self.value(params.critic, batch.value_in)
+
+        def seq(x):  # [C, L, ...] <-> [L, C, ...]
+            return jnp.swapaxes(x, 0, 1)
+
+        start, restart = seq(batch.start), seq(batch.restart)
+
+        def run(cell, stored, inputs):
+            return seq(unroll(cell, seq(stored), seq(inputs), start, restart))
+
+        logits = run(lambda h, x: self._actor_step(params.actor, h, x), batch.hidden.actor, batch.actor_in)
+        value = run(lambda h, x: self._critic_step(params.critic, h, x), batch.hidden.critic, batch.value_in)
+        return logits, value
 
     def loss(self, params: Params, batch: Sample):
         """Actor loss (clipped surrogate minus entropy bonus) plus `value_coef` times the value loss;
         the actor's gradient comes only from the first, the critic's only from the second."""
         c = self.config
-        logp_all = jax.nn.log_softmax(self.logits(params.actor, batch.actor_in))
+        logits, v = self.outputs(params, batch)
+        logp_all = jax.nn.log_softmax(logits)
         log_prob = jnp.take_along_axis(logp_all, batch.action[..., None], axis=-1)[..., 0]
         entropy = -(jnp.exp(logp_all) * logp_all).sum(-1).mean()
         policy, clip_frac = ppo_clip_loss(log_prob, batch.log_prob, batch.advantage, c.clip_eps)
-        v = self.value(params.critic, batch.value_in)
         vloss = value_loss(v, batch.value, batch.target, c.clip_eps if c.value_clip else None, c.huber_delta)
         metrics = {
             "loss/policy": policy,
@@ -429,7 +634,7 @@ class MAPPO:
         key, k_collect, k_epochs = jax.random.split(runner.key, 3)
         params = runner.params
 
-        env_state, traj = self.collect(params, runner.env_state, k_collect)
+        (env_state, hidden), traj = self.rollout(params, runner.env_state, runner.hidden, k_collect)
 
         # GAE on denormalised values (the statistics they were predicted under), then the targets
         # normalised by the statistics updated with this batch's returns.
@@ -451,19 +656,8 @@ class MAPPO:
             target = returns
         adv = (adv - adv.mean()) / (adv.std() + 1e-5)
 
-        def flat(x):
-            return x.reshape((-1,) + x.shape[3:])
-
-        data = Sample(
-            actor_in=flat(traj.actor_in),
-            value_in=flat(traj.value_in),
-            action=flat(traj.action),
-            log_prob=flat(traj.log_prob),
-            value=flat(traj.value),
-            advantage=flat(adv),
-            target=flat(target),
-        )
-        n = data.action.shape[0]
+        data = self.samples(traj, adv, target)
+        n = data.action.shape[0]  # samples, or chunks when recurrent
 
         def epoch(carry, k):
             perm = jax.random.permutation(k, n)
@@ -488,6 +682,7 @@ class MAPPO:
             env_state=env_state,
             key=key,
             step=runner.step + self.steps_per_iteration,
+            hidden=hidden,
         )
         return runner, metrics
 
@@ -495,10 +690,17 @@ class MAPPO:
         return runner.params.actor
 
     def policy_init(self, params, env_state, key) -> dict:
-        return {}
+        """`{}`; recurrent: `{"actor_h": [A, rnn_hidden]}`, zeros (an episode's start)."""
+        hidden = self.zero_hidden()
+        return {} if hidden is None else {"actor_h": hidden.actor}
+
+    def policy_logits(self, params, carry, env_state) -> tuple[jax.Array, dict]:
+        """`(logits [A, action_size], carry)` of the actor on one unbatched env state."""
+        h, logits = self._actor_step(params, carry.get("actor_h"), self.actor_inputs(env_state.obs))
+        return logits, carry if h is None else {"actor_h": h}
 
     def act(self, params, carry, env_state, key, greedy: bool):
-        logits = self.logits(params, self.actor_inputs(env_state.obs))
+        logits, carry = self.policy_logits(params, carry, env_state)
         if greedy:
             return jnp.argmax(logits, axis=-1).astype(jnp.int32), carry
         return jax.random.categorical(key, logits).astype(jnp.int32), carry

@@ -1,0 +1,273 @@
+"""MAPPO and IPPO with `recurrent=True` (the reference's rMAPPO): the unroll's
+resets on a hand-made sequence, hidden states stored and zeroed at episode
+starts during collection and carried across iterations, the chunked unroll
+reproducing the rollout's log-probs and values, a seed-vmapped smoke run of
+each, `act` threading the actor's hidden state, config checks, a train.py run
+that resumes exactly, and (slow) learning on navigation-2 over five seeds."""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from test_mappo import LEARN_CONFIG, LEARN_SEEDS
+
+import runs
+import train
+from algorithms import common, ippo, mappo
+from mamujoco_tasks import make
+
+# -- the unroll on a hand-made sequence -----------------------------------------
+
+
+def test_unroll_resets_hand_worked():
+    """A counter cell, h' = h + x, y = h': one sequence (column 0) restarts from its stored
+    state 10 at step 0 and starts an episode at step 2; column 1 restarts from stored states at
+    steps 0 and 3 (a chunk crossing into another rollout) and never starts an episode."""
+    stored = jnp.array([[10.0, 5.0], [99.0, 99.0], [0.0, 99.0], [99.0, 7.0]])[..., None]  # [L=4, B=2, H=1]
+    x = jnp.ones((4, 2, 1))
+    start = jnp.array([[False, False], [False, False], [True, False], [False, False]])
+    restart = jnp.array([[True, True], [False, False], [False, False], [False, True]])
+    y = mappo.unroll(lambda h, x: (h + x, h + x), stored, x, start, restart)
+    # column 0: 10 + 1 = 11, 12, then zeroed: 0 + 1 = 1, 2 (stored 99s never read)
+    # column 1: 5 + 1 = 6, 7, 8, then the stored 7: 7 + 1 = 8
+    np.testing.assert_array_equal(y[..., 0], [[11.0, 6.0], [12.0, 7.0], [1.0, 8.0], [2.0, 8.0]])
+
+
+# -- the learner on an env ------------------------------------------------------
+
+# 2 envs x 6 steps x 2 agents = 24 steps, 6 chunks of 4 (2 minibatches of 3). Episodes of 4
+# steps: in the first rollout step 3 ends each env's episode (step 4 starts one, inside the
+# chunk of steps 2-5 of the second rollout of each env's agents); the chunk of steps 4, 5 of
+# one (env, agent) runs on into steps 0, 1 of the next.
+REC = mappo.Config(
+    num_envs=2,
+    rollout_len=6,
+    epochs=2,
+    num_minibatches=2,
+    hidden=(16,),
+    recurrent=True,
+    rnn_hidden=8,
+    data_chunk_length=4,
+)
+
+
+@pytest.fixture(scope="module")
+def env():
+    return make("navigation-2", backend="native", episode_length=4)
+
+
+@pytest.fixture(scope="module")
+def learner(env):
+    return mappo.make_learner(REC, env)
+
+
+@pytest.fixture(scope="module")
+def rollouts(learner):
+    """Two rollouts: from init (its params), and from the runner after one iteration."""
+    rollout = jax.jit(learner.rollout)
+    first = jax.jit(learner.init)(jax.random.key(0))
+    (_, hidden), traj = rollout(first.params, first.env_state, first.hidden, jax.random.key(1))
+    second, _ = jax.jit(learner.iterate)(first)
+    _, traj2 = rollout(second.params, second.env_state, second.hidden, jax.random.key(2))
+    return {"first": (first, traj, hidden), "second": (second, traj2)}
+
+
+def test_hidden_states_reset_at_episode_starts(rollouts, env):
+    first, traj, hidden = rollouts["first"]
+    second, traj2 = rollouts["second"]
+    a, h = env.num_agents, REC.rnn_hidden
+    assert traj.hidden.actor.shape == traj.hidden.critic.shape == (6, 2, a, h)
+    assert bool(traj.done[3].all()) and int(traj.done.sum()) == 2  # each env's episode ends at step 3
+    norms = {k: np.abs(np.asarray(getattr(traj.hidden, k))).max(axis=(2, 3)) for k in ("actor", "critic")}
+    for k, n in norms.items():
+        # zero entering step 0 (init) and step 4 (the episode begun after step 3), non-zero elsewhere
+        assert (n[[0, 4]] == 0).all() and (n[[1, 2, 3, 5]] > 0).all(), k
+    # The runner carries the states across iterations: the second rollout begins mid-episode
+    # (episode step 2), from non-zero states; its episodes end at steps 1 and 5.
+    assert np.abs(np.asarray(second.hidden.actor)).max() > 0
+    np.testing.assert_array_equal(traj2.hidden.actor[0], second.hidden.actor)
+    assert bool(traj2.done[1].all()) and bool(traj2.done[5].all()) and int(traj2.done.sum()) == 4
+    n2 = np.abs(np.asarray(traj2.hidden.critic)).max(axis=(2, 3))
+    assert (n2[2] == 0).all() and (n2[[0, 1, 3, 4, 5]] > 0).all()
+    # The final states of a rollout are the last step's, zeroed where its episode ended.
+    assert np.abs(np.asarray(hidden.actor)).max() > 0
+
+
+def test_next_value_continues_the_critic_state(rollouts):
+    _, traj, _ = rollouts["first"]
+    # Within an episode, V of the state reached is the next step's value (same hidden state) ...
+    np.testing.assert_allclose(traj.next_value[:3], traj.value[1:4], rtol=1e-5, atol=1e-6)
+    # ... at the truncation, V of the pre-reset state, not the new episode's first value.
+    assert not np.allclose(traj.next_value[3], traj.value[4], atol=1e-4)
+
+
+@pytest.mark.parametrize("which", ["first", "second"])
+def test_chunked_unroll_reproduces_the_rollout(rollouts, learner, which):
+    """Chunks unrolled from the stored hidden states, with the episode starts, give the log-probs
+    and values of collection (measured: log-probs bit-equal, values within 2.4e-7, float
+    rounding of other batch shapes): the first ratio is 1, no sample is clipped."""
+    runner, traj = rollouts[which][:2]
+    zeros = jnp.zeros(traj.action.shape)
+    data = learner.samples(traj, zeros, zeros)
+    assert data.action.shape == (6, 4) and data.hidden.actor.shape == (6, 4, REC.rnn_hidden)
+    outputs = jax.jit(learner.outputs)
+    logits, value = outputs(runner.params, data)
+    log_prob = jnp.take_along_axis(jax.nn.log_softmax(logits), data.action[..., None], axis=-1)[..., 0]
+    np.testing.assert_allclose(log_prob, data.log_prob, rtol=0, atol=1e-6)
+    np.testing.assert_allclose(value, data.value, rtol=0, atol=1e-6)
+    _, metrics = jax.jit(learner.loss)(runner.params, data)
+    assert abs(float(metrics["train/approx_kl"])) < 1e-6 and float(metrics["train/clip_frac"]) == 0.0
+    # The check can fail: unrolled from zero states instead (the reference's bug when chunks cross
+    # rollouts), values move wherever a chunk starts mid-episode.
+    blank = data._replace(hidden=jax.tree.map(jnp.zeros_like, data.hidden))
+    _, wrong = outputs(runner.params, blank)
+    assert np.abs(np.asarray(wrong - data.value)).max() > 1e-4
+    # ... and without the resets at the episode starts inside chunks (one in each rollout).
+    _, wrong = outputs(runner.params, data._replace(start=jnp.zeros_like(data.start)))
+    assert np.abs(np.asarray(wrong - data.value)).max() > 1e-4
+
+
+@pytest.mark.parametrize("module", [mappo, ippo])
+def test_smoke_two_seeds(env, module):
+    """Three iterations of two seeds vmapped, as train.py runs them: losses finite, every
+    parameter (the GRUs included) moves, and (MAPPO) greedy evaluation threads the policy carry."""
+    cfg = module.Config(**{**dataclasses.asdict(REC), "value_input": module.Config().value_input})
+    learner = module.make_learner(cfg, env)
+    runner = jax.jit(jax.vmap(learner.init))(jax.random.split(jax.random.key(0), 2))
+    after, metrics = common.chunk_runner(learner)(runner, 3)
+    assert int(after.step[0]) == 3 * 12 and after.hidden.critic.shape == (2, 2, env.num_agents, REC.rnn_hidden)
+    for k, v in metrics.items():
+        assert v.shape == (2, 3) and bool(jnp.all(jnp.isfinite(v))), k
+    assert "GRUCell_0" in after.params.actor["params"] and "GRUCell_0" in after.params.critic["params"]
+    moved = jax.tree.map(
+        lambda a, b: np.abs(np.asarray(a - b)).max(axis=tuple(range(1, a.ndim))), runner.params, after.params
+    )
+    assert all((v > 0).all() for v in jax.tree.leaves(moved))
+    if module is ippo:
+        return  # the policy is the same for both: evaluate it once
+    params = learner.policy_params(after)
+    out = jax.jit(jax.vmap(lambda p, k: common.evaluate(learner, p, env, k, 2)))(
+        params, jax.random.split(jax.random.key(1), 2)
+    )
+    assert out["return"].shape == (2, 2) and bool(jnp.all(jnp.isfinite(out["return"])))
+
+
+def test_act_threads_the_hidden_state(rollouts, learner, env):
+    """Two observation histories ending in the same observation: different logits."""
+    params = learner.policy_params(rollouts["first"][0])
+    state = env.reset(jax.random.key(7))
+    carry = learner.policy_init(params, state, jax.random.key(8))
+    assert set(carry) == {"actor_h"} and carry["actor_h"].shape == (env.num_agents, REC.rnn_hidden)
+    assert not np.asarray(carry["actor_h"]).any()
+    logits_of = jax.jit(learner.policy_logits)
+    act = jax.jit(learner.act, static_argnums=4)
+    last = state.replace(obs=state.obs + 0.5)
+    ends = []
+    for first_obs in (state.obs, -state.obs):
+        _, c = act(params, carry, state.replace(obs=first_obs), jax.random.key(9), True)
+        logits, c2 = logits_of(params, c, last)
+        actions, c3 = act(params, c, last, jax.random.key(9), True)
+        np.testing.assert_array_equal(c3["actor_h"], c2["actor_h"])  # act carries what the actor returned
+        np.testing.assert_array_equal(actions, jnp.argmax(logits, -1))
+        ends.append((logits, c2["actor_h"]))
+    assert np.abs(np.asarray(ends[0][1] - ends[1][1])).max() > 1e-4
+    assert np.abs(np.asarray(ends[0][0] - ends[1][0])).max() > 1e-6  # the output layer's gain is 0.01
+
+
+@pytest.mark.parametrize(
+    "field, value, match",
+    [
+        ("data_chunk_length", 5, "data_chunk_length"),  # 24 steps do not split into chunks of 5
+        ("data_chunk_length", 0, "data_chunk_length"),
+        ("rnn_hidden", 0, "rnn_hidden"),
+        ("num_minibatches", 4, "6 chunks"),  # 24 samples split in 4, the 6 chunks do not
+    ],
+)
+def test_bad_recurrent_config(env, field, value, match):
+    with pytest.raises(ValueError, match=match):
+        mappo.make_learner(dataclasses.replace(REC, **{field: value}), env)
+
+
+# -- train.py: a recurrent run and its resume -------------------------------------
+
+TINY = mappo.Config(num_envs=2, rollout_len=10, epochs=2, hidden=(8,), recurrent=True, rnn_hidden=8)
+
+
+def tiny_cfg(runs_dir, name) -> train.TrainConfig:
+    """Two chunks of one iteration (2 envs x 10 steps, 4 chunks of the default 10 steps),
+    each evaluated and checkpointed."""
+    return train.TrainConfig(
+        task="navigation-2",
+        algo="mappo",
+        seed=3,
+        total_steps=40,
+        backend="native",
+        eval_every=20,
+        eval_episodes=2,
+        checkpoint_every=20,
+        log_every=20,
+        runs_dir=str(runs_dir),
+        run_name=name,
+        progress=False,
+    )
+
+
+def test_train_py_resume_gives_the_same_run(tmp_path, monkeypatch):
+    whole = train.main(tiny_cfg(tmp_path, "whole"), TINY)
+    _, algo_cfg = train.load_config(whole.run_dir)
+    assert algo_cfg == TINY and np.all(np.isfinite(whole.eval["eval/return"]))
+    saves = runs.kill_at_second_save(monkeypatch, tiny_cfg(tmp_path, "killed"), TINY)
+    assert saves == [1]
+    resumed = train.main(train.TrainConfig(resume=str(tmp_path / "killed"), progress=False))
+    assert resumed.iteration == whole.iteration == 2
+    assert runs.leaves_equal(resumed.runner, whole.runner)  # hidden states included
+
+
+# -- recurrent MAPPO learns --------------------------------------------------------
+
+# test_mappo's learning configuration (lr 7e-4, 16 envs x 25 steps, 15 epochs) with the GRU:
+# 800 steps per update in 80 chunks of 10, one minibatch.
+LEARN_RECURRENT = dataclasses.replace(LEARN_CONFIG, recurrent=True)
+
+
+@pytest.mark.slow
+def test_recurrent_mappo_learns_navigation_2(tmp_path):
+    """Five seeds vmapped in one train.py run, 200k env steps each, recurrent actor and critic;
+    each seed's greedy policy scored on 64 fresh episodes against the uniform random policy (0)
+    and the scripted controller (1) on the same episodes. Pass: mean normalised score over
+    seeds >= 0.4 (the feed-forward test's threshold). Not measured yet."""
+    cfg = train.TrainConfig(
+        task="navigation-2",
+        algo="mappo",
+        seeds=LEARN_SEEDS,
+        total_steps=200_000,
+        backend="native",
+        eval_every=0,
+        eval_episodes=8,
+        checkpoint_every=0,
+        log_every=20_000,
+        runs_dir=str(tmp_path),
+        run_name="learn",
+        progress=False,
+    )
+    t0 = time.perf_counter()
+    result = train.main(cfg, LEARN_RECURRENT)
+    wall = time.perf_counter() - t0
+    learner, env = result.learner, result.learner.env
+    _, eval_keys = common.seed_keys(LEARN_SEEDS)
+    keys = jax.vmap(jax.random.fold_in, in_axes=(0, None))(eval_keys, 10**6)  # not an iteration train.py used
+    score = jax.jit(jax.vmap(lambda p, k: common.score_returns(learner, p, env, k, 64)))
+    out = {k: np.asarray(v) for k, v in score(learner.policy_params(result.runner), keys).items()}
+    worst = int(np.argmin(out["normalised_score"]))
+    print(
+        f"recurrent mappo navigation-2, {len(LEARN_SEEDS)} seeds x 200k env steps, train.py wall {wall:.0f} s\n"
+        f"  greedy   {np.round(out['return'], 1)}\n  random   {np.round(out['random_return'], 1)}\n"
+        f"  scripted {np.round(out['scripted_return'], 1)}\n  score    {np.round(out['normalised_score'], 3)}, "
+        f"mean {out['normalised_score'].mean():.3f}, worst seed {LEARN_SEEDS[worst]}"
+    )
+    assert out["normalised_score"].mean() >= 0.4, out
