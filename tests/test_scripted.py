@@ -129,6 +129,7 @@ def test_assignments_hand_worked_and_brute_force():
 
 # -- each family: scripted well above random, on the same episodes --------------------------
 
+
 def references(env, episodes):
     """(score_returns of the random policy as the learner, the scripted controller's evaluate)."""
     ctrl = scripted.controller(env)
