@@ -18,6 +18,24 @@ scale at every team size; it ranks policies as the sum does.
 One iteration: `rollout_len` epsilon-greedy steps in each of `num_envs`
 auto-resetting envs, then `updates_per_iteration` gradient steps on
 `batch_size` transitions.
+
+With `recurrent` (EPyMARL's recurrent agents, for partially observable
+tasks) the utility network is a GRU over each agent's observation history
+(`networks.RecurrentQ`: Dense -> GRUCell -> Dense, one-hot id in the
+input). Each env's agents' GRU states live in the Runner (and in `act`'s
+carry), zeroed where an episode starts. The replay holds chunks of
+`seq_len` consecutive team steps per env, global states included
+(`replay.SequenceBuffer`), with the GRU state that entered each chunk,
+stored as acting had it (R2D2's stored state, no burn-in); a gradient step
+unrolls the online and the target utility networks over `batch_size //
+seq_len` chunks from that state, mixes every step on its global state and
+takes the TD error above at every step. Nothing is masked: every stored
+step is a real env step (the envs auto-reset, so chunks need no padding);
+an episode start inside a chunk zeroes the state there, `terminated` cuts
+the bootstrap, and a truncated step bootstraps from its pre-reset
+observation and state, the utilities read by the GRU state of its own
+episode. R-PS (`algorithms/rps.py`) has no recurrent agents: it rejects
+`recurrent`.
 """
 
 from __future__ import annotations
@@ -31,7 +49,7 @@ import jax.numpy as jnp
 import optax
 from flax import struct
 
-from algorithms import mixers, replay
+from algorithms import mixers, networks, replay
 from algorithms.networks import MLP
 from mamujoco_tasks.wrappers import batched
 
@@ -58,7 +76,7 @@ class Config:
     learning_starts: int = 1000
     """Env steps (summed over the batch) collected before the first update."""
     hidden: tuple[int, ...] = (64, 64)
-    """Hidden widths of the per-agent utility network."""
+    """Hidden widths of the feed-forward per-agent utility network (unused with `recurrent`)."""
     mixer_embed: int = 32
     """Width of the mixing layer."""
     mixer_hyper_hidden: int = 64
@@ -79,11 +97,29 @@ class Config:
     """Multiplies the team reward in the TD target. Sparse tasks with small
     rewards (foraging: 1 / (number of food levels) per item) learn much faster
     when the reward stands well above the initial error of Q_tot."""
+    recurrent: bool = False
+    """A GRU utility network over each agent's observation history, trained
+    on replayed chunks of `seq_len` steps (the module docstring); off: the
+    feed-forward network on the current observation."""
+    rnn_hidden: int = 64
+    """With `recurrent`: width of the Dense and GRU layers (EPyMARL's
+    rnn_hidden_dim 64)."""
+    seq_len: int = 8
+    """With `recurrent`: steps per replayed chunk. A gradient step takes
+    batch_size // seq_len chunks (16 at the defaults: the feed-forward
+    learner's 128 transitions per step, from 16 places in the buffer),
+    which holds buffer_size // seq_len chunks (the same 10000 transitions).
+    8 is a choice, not a measurement: long enough to learn from a few
+    steps of history (the stored state carries what came before), short
+    enough that the state stored at a chunk's start is rarely stale."""
 
 
-def validate(config: Config, env) -> None:
-    """Raises ValueError naming the first bad field."""
-    for name in ("num_envs", "rollout_len", "updates_per_iteration", "buffer_size", "batch_size"):
+def validate(config: Config, env, allow_recurrent: bool = False) -> None:
+    """Raises ValueError naming the first bad field. `allow_recurrent`: the
+    learner has recurrent agents (QMIX does; R-PS, which calls this with its
+    own Config, does not)."""
+    counts = ("num_envs", "rollout_len", "updates_per_iteration", "buffer_size", "batch_size", "rnn_hidden", "seq_len")
+    for name in counts:
         if getattr(config, name) < 1:
             raise ValueError(f"{name} must be >= 1, got {getattr(config, name)}")
     for name in ("lr", "mixer_embed", "mixer_hyper_hidden", "target_update_interval", "max_grad_norm", "reward_scale"):
@@ -93,6 +129,19 @@ def validate(config: Config, env) -> None:
         raise ValueError(f"hidden widths must be >= 1, got {config.hidden}")
     if config.batch_size > config.buffer_size:
         raise ValueError(f"batch_size ({config.batch_size}) must not exceed buffer_size ({config.buffer_size})")
+    if config.recurrent:
+        if not allow_recurrent:
+            raise ValueError(f"recurrent: {type(config).__module__} has no recurrent agents; recurrent must be False")
+        if config.batch_size < config.seq_len:
+            raise ValueError(
+                f"batch_size ({config.batch_size}) must be >= seq_len ({config.seq_len}) with recurrent "
+                "(a gradient step takes batch_size // seq_len chunks)"
+            )
+        if config.buffer_size // config.seq_len < config.num_envs:
+            raise ValueError(
+                f"buffer_size // seq_len ({config.buffer_size // config.seq_len} chunks) must be >= num_envs "
+                f"({config.num_envs}) with recurrent (each env writes its own chunks)"
+            )
     if config.learning_starts < 0 or config.eps_decay_steps < 0:
         raise ValueError("learning_starts and eps_decay_steps must be >= 0")
     if not 0.0 <= config.gamma < 1.0:
@@ -144,25 +193,29 @@ def agent_ids(num_agents: int, batch_shape: tuple[int, ...] = ()) -> jax.Array:
     return jnp.broadcast_to(jnp.eye(num_agents), batch_shape + (num_agents, num_agents))
 
 
+def env_step(benv, env_state, actions: jax.Array):
+    """One step of the batched env: `(next env state, Transition [E, ...])`."""
+    state = jax.vmap(benv.global_state)(env_state)
+    nxt = benv.step(env_state, actions)
+    tr = Transition(
+        obs=env_state.obs,
+        action=actions,
+        reward=nxt.reward,
+        terminated=nxt.terminated,
+        next_obs=nxt.info["final_obs"],
+        state=state,
+        next_state=nxt.info["final_global_state"],
+    )
+    return nxt, tr
+
+
 def collect(benv, env_state, key: jax.Array, policy: Callable, rollout_len: int):
     """`rollout_len` steps of `policy(obs [E, A, O], key) -> actions [E, A]`
     in the batched env; returns the final env state and the transitions,
     flattened to `[rollout_len * E, ...]`."""
 
     def step(env_state, k):
-        actions = policy(env_state.obs, k)
-        state = jax.vmap(benv.global_state)(env_state)
-        nxt = benv.step(env_state, actions)
-        tr = Transition(
-            obs=env_state.obs,
-            action=actions,
-            reward=nxt.reward,
-            terminated=nxt.terminated,
-            next_obs=nxt.info["final_obs"],
-            state=state,
-            next_state=nxt.info["final_global_state"],
-        )
-        return nxt, tr
+        return env_step(benv, env_state, policy(env_state.obs, k))
 
     env_state, traj = jax.lax.scan(step, env_state, jax.random.split(key, rollout_len))
     return env_state, jax.tree.map(lambda x: x.reshape((-1,) + x.shape[2:]), traj)
@@ -194,17 +247,22 @@ class Runner:
     key: jax.Array
     step: jax.Array  # [] int32 env steps so far (summed over the batch)
     updates: jax.Array  # [] int32 gradient steps so far
+    hidden: object = None  # [num_envs, A, rnn_hidden] GRU states after each env's last step; None unless recurrent
 
 
 class QMIX:
     def __init__(self, config: Config, env):
-        validate(config, env)
+        validate(config, env, allow_recurrent=True)
         self.config = config
         self.env = env
         self.benv = batched(env, config.num_envs)
         self.num_agents = env.num_agents
         self.steps_per_iteration = config.rollout_len * config.num_envs
-        self.agent_net = MLP(features=config.hidden, out=env.action_size)
+        if config.recurrent:
+            self.agent_net = networks.RecurrentQ(hidden=config.rnn_hidden, out=env.action_size)
+        else:
+            self.agent_net = MLP(features=config.hidden, out=env.action_size)
+        self.chunks_per_batch = config.batch_size // config.seq_len  # with recurrent
         self.mixer = mixers.QMixer(embed_dim=config.mixer_embed, hyper_hidden=config.mixer_hyper_hidden)
         self.optimizer = optax.chain(optax.clip_by_global_norm(config.max_grad_norm), optax.adam(config.lr))
 
@@ -214,48 +272,89 @@ class QMIX:
         ids = agent_ids(self.num_agents, obs.shape[:-2])
         return self.agent_net.apply(agent_params, jnp.concatenate([obs, ids], axis=-1))
 
-    def loss(self, params: Params, target: Params, batch: Transition):
+    def agent_step(self, agent_params, h: jax.Array, obs: jax.Array) -> tuple[jax.Array, jax.Array]:
+        """Recurrent: `h [..., A, rnn_hidden]`, `obs [..., A, O]` -> `(h', utilities [..., A, num_actions])`."""
+        ids = agent_ids(self.num_agents, obs.shape[:-2])
+        return self.agent_net.apply(agent_params, h, jnp.concatenate([obs, ids], axis=-1))
+
+    def unroll_agent(self, agent_params, chunk: replay.SequenceStep, h0: jax.Array) -> tuple[jax.Array, jax.Array]:
+        """Recurrent: `(q, q_next)`, each `[B, T, A, num_actions]`, over chunks
+        `[B, T, ...]` from their start states `h0 [B, A, rnn_hidden]` (`networks.unroll`)."""
+        time_major = jax.tree.map(lambda x: jnp.swapaxes(x, 0, 1), chunk)
+        tr = time_major.transition
+        step = lambda h, obs: self.agent_step(agent_params, h, obs)
+        q, q_next = networks.unroll(step, h0, tr.obs, tr.next_obs, time_major.first)
+        return jnp.swapaxes(q, 0, 1), jnp.swapaxes(q_next, 0, 1)
+
+    def _mixed_td(self, params: Params, target: Params, batch: Transition, q, next_q_online, next_q_target):
+        """The TD loss from the agents' utilities at `batch.obs` and (online,
+        target) at `batch.next_obs`; any leading batch axes."""
         cfg = self.config
-        q = self.agent_q(params.agent, batch.obs)
-        chosen = jnp.take_along_axis(q, batch.action[..., None], axis=-1)[..., 0]  # [B, A]
+        chosen = jnp.take_along_axis(q, batch.action[..., None], axis=-1)[..., 0]  # [..., A]
         q_tot = self.mixer.apply(params.mixer, chosen, batch.state)
         y = mixers.double_q_target(
             cfg.reward_scale * team_reward(batch.reward),
             batch.terminated,
             cfg.gamma,
-            self.agent_q(params.agent, batch.next_obs),
-            self.agent_q(target.agent, batch.next_obs),
+            next_q_online,
+            next_q_target,
             lambda qs: self.mixer.apply(target.mixer, qs, batch.next_state),
         )
         td = q_tot - jax.lax.stop_gradient(y)
         loss = jnp.mean(td**2)
         return loss, {"loss/td": loss, "train/q_tot": q_tot.mean()}
 
+    def loss(self, params: Params, target: Params, batch: Transition):
+        q = self.agent_q(params.agent, batch.obs)
+        next_online = self.agent_q(params.agent, batch.next_obs)
+        next_target = self.agent_q(target.agent, batch.next_obs)
+        return self._mixed_td(params, target, batch, q, next_online, next_target)
+
+    def sequence_loss(self, params: Params, target: Params, chunk: replay.SequenceStep, h0: jax.Array):
+        """Recurrent: the TD loss of every step of chunks `[B, T, ...]`, both
+        utility networks unrolled from the stored states `h0 [B, A, rnn_hidden]`."""
+        q, next_online = self.unroll_agent(params.agent, chunk, h0)
+        _, next_target = self.unroll_agent(target.agent, chunk, h0)
+        return self._mixed_td(params, target, chunk.transition, q, next_online, next_target)
+
     # -- Learner protocol --------------------------------------------------
     def init(self, key: jax.Array) -> Runner:
+        cfg = self.config
         k_agent, k_mixer, k_env, key = jax.random.split(key, 4)
         a, o = self.num_agents, self.env.observation_size
         s = self.env.global_state_size
-        params = Params(
-            agent=self.agent_net.init(k_agent, jnp.zeros((a, o + a))),
-            mixer=self.mixer.init(k_mixer, jnp.zeros((a,)), jnp.zeros((s,))),
-        )
         example = Transition.zeros(a, o, s)
+        if cfg.recurrent:
+            h = jnp.zeros((a, cfg.rnn_hidden))
+            agent = self.agent_net.init(k_agent, h, jnp.zeros((a, o + a)))
+            step = replay.SequenceStep(transition=example, first=jnp.zeros((), bool))
+            buffer = replay.sequence_init(step, h, cfg.buffer_size // cfg.seq_len, cfg.seq_len, cfg.num_envs)
+            hidden = jnp.zeros((cfg.num_envs, a, cfg.rnn_hidden))
+        else:
+            agent = self.agent_net.init(k_agent, jnp.zeros((a, o + a)))
+            buffer = replay.init(example, cfg.buffer_size)
+            hidden = None
+        params = Params(agent=agent, mixer=self.mixer.init(k_mixer, jnp.zeros((a,)), jnp.zeros((s,))))
         return Runner(
             params=params,
             target=params,
             opt_state=self.optimizer.init(params),
-            buffer=replay.init(example, self.config.buffer_size),
+            buffer=buffer,
             env_state=self.benv.reset(k_env),
             key=key,
             step=jnp.zeros((), jnp.int32),
             updates=jnp.zeros((), jnp.int32),
+            hidden=hidden,
         )
 
     def _update(self, runner: Runner, key: jax.Array) -> tuple[Runner, dict]:
         cfg = self.config
-        batch = replay.sample(runner.buffer, key, cfg.batch_size)
-        grads, metrics = jax.grad(self.loss, has_aux=True)(runner.params, runner.target, batch)
+        if cfg.recurrent:
+            chunk, h0 = replay.sequence_sample(runner.buffer, key, self.chunks_per_batch)
+            grads, metrics = jax.grad(self.sequence_loss, has_aux=True)(runner.params, runner.target, chunk, h0)
+        else:
+            batch = replay.sample(runner.buffer, key, cfg.batch_size)
+            grads, metrics = jax.grad(self.loss, has_aux=True)(runner.params, runner.target, batch)
         updates, opt_state = self.optimizer.update(grads, runner.opt_state, runner.params)
         params = optax.apply_updates(runner.params, updates)
         n = runner.updates + 1
@@ -271,44 +370,78 @@ class QMIX:
         key, k_collect, k_update = jax.random.split(runner.key, 3)
         epsilon = mixers.linear_epsilon(runner.step, cfg.eps_start, cfg.eps_end, cfg.eps_decay_steps)
 
-        def policy(obs, k):
-            return mixers.epsilon_greedy(k, self.agent_q(runner.params.agent, obs), epsilon)
+        if cfg.recurrent:
+            runner = self._collect_recurrent(runner, k_collect, epsilon)
+            ready = lambda r: (r.step >= cfg.learning_starts) & (r.buffer.size >= self.chunks_per_batch)
+        else:
 
-        env_state, traj = collect(self.benv, runner.env_state, k_collect, policy, cfg.rollout_len)
-        runner = runner.replace(
-            env_state=env_state,
-            buffer=replay.add_batch(runner.buffer, traj),
-            key=key,
-            step=runner.step + self.steps_per_iteration,
-        )
-        runner, metrics = update_phase(self._update, runner, k_update, cfg)
-        metrics.update(episode_metrics(env_state))
+            def policy(obs, k):
+                return mixers.epsilon_greedy(k, self.agent_q(runner.params.agent, obs), epsilon)
+
+            env_state, traj = collect(self.benv, runner.env_state, k_collect, policy, cfg.rollout_len)
+            runner = runner.replace(env_state=env_state, buffer=replay.add_batch(runner.buffer, traj))
+            ready = None
+        runner = runner.replace(key=key, step=runner.step + self.steps_per_iteration)
+        runner, metrics = update_phase(self._update, runner, k_update, cfg, ready)
+        metrics.update(episode_metrics(runner.env_state))
         metrics["train/epsilon"] = epsilon
         return runner, metrics
+
+    def _collect_recurrent(self, runner: Runner, key: jax.Array, epsilon: jax.Array) -> Runner:
+        """`rollout_len` epsilon-greedy steps of the recurrent agents in every
+        env, each step written to the sequence buffer with the GRU states
+        that entered it."""
+        agent = runner.params.agent
+
+        def step(carry, k):
+            env_state, hidden, buffer = carry
+            first = env_state.step_count == 0  # [E]: these obs open an episode
+            h = networks.reset_where(hidden, first)
+            hidden, q = self.agent_step(agent, h, env_state.obs)
+            nxt, tr = env_step(self.benv, env_state, mixers.epsilon_greedy(k, q, epsilon))
+            buffer = replay.sequence_add(buffer, replay.SequenceStep(transition=tr, first=first), h)
+            return (nxt, hidden, buffer), None
+
+        carry = (runner.env_state, runner.hidden, runner.buffer)
+        keys = jax.random.split(key, self.config.rollout_len)
+        (env_state, hidden, buffer), _ = jax.lax.scan(step, carry, keys)
+        return runner.replace(env_state=env_state, hidden=hidden, buffer=buffer)
 
     def policy_params(self, runner: Runner):
         return runner.params.agent
 
     def policy_init(self, params, env_state, key):
+        """`{}`, or with `recurrent` `{"hidden": [A, rnn_hidden]}` zeros."""
+        if self.config.recurrent:
+            return {"hidden": jnp.zeros((self.num_agents, self.config.rnn_hidden))}
         return {}
 
     def act(self, params, carry, env_state, key, greedy: bool):
-        q = self.agent_q(params, env_state.obs)
+        if self.config.recurrent:
+            # Zeroed where an episode starts, so the carry may run on through auto-resets.
+            h = networks.reset_where(carry["hidden"], env_state.step_count == 0)
+            h, q = self.agent_step(params, h, env_state.obs)
+            carry = {"hidden": h}
+        else:
+            q = self.agent_q(params, env_state.obs)
         eps = 0.0 if greedy else self.config.eps_end
         return mixers.epsilon_greedy(key, q, eps), carry
 
 
-def update_phase(update: Callable, runner, key: jax.Array, cfg) -> tuple[object, dict]:
+def update_phase(update: Callable, runner, key: jax.Array, cfg, ready: Callable | None = None) -> tuple[object, dict]:
     """`cfg.updates_per_iteration` calls of `update(runner, key) -> (runner,
-    metrics)` once `cfg.learning_starts` env steps are collected (no-ops with
-    zero metrics before); returns the metrics averaged over the updates."""
+    metrics)` once `ready(runner)` (by default: `cfg.learning_starts` env
+    steps and a batch's worth are collected; no-ops with zero metrics
+    before); returns the metrics averaged over the updates."""
     example = jax.eval_shape(update, runner, key)[1]
+    if ready is None:
+        ready = lambda r: r.step >= max(cfg.learning_starts, cfg.batch_size)
 
     def skip(r, k):
         return r, jax.tree.map(lambda m: jnp.zeros(m.shape, m.dtype), example)
 
     def body(r, k):
-        return jax.lax.cond(r.step >= max(cfg.learning_starts, cfg.batch_size), update, skip, r, k)
+        return jax.lax.cond(ready(r), update, skip, r, k)
 
     runner, metrics = jax.lax.scan(body, runner, jax.random.split(key, cfg.updates_per_iteration))
     return runner, jax.tree.map(lambda m: m.mean(axis=0), metrics)
