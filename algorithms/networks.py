@@ -26,7 +26,15 @@ class RecurrentQ(nn.Module):
     """A recurrent action-value network, EPyMARL's `RNNAgent`: Dense -> ReLU
     -> GRUCell -> Dense. One step: `(h [..., hidden], x [..., in]) -> (h'
     [..., hidden], q [..., out])`; unroll it over time with `lax.scan`. The
-    caller zeroes `h` where an episode starts."""
+    caller zeroes `h` where an episode starts.
+
+    The recurrent kernels start LeCun-normal, as the input kernels, not
+    flax's orthogonal default: orthogonal init runs a QR factorisation, and
+    `train.py` vmaps `init` over seeds, where jaxlib's batched CPU LAPACK QR
+    deadlocked a 2-seed run (gdb: both XLA Eigen workers parked in
+    `ParallelBatchMap` under `lapack_sgeqrf_ffi`; the race of the MJX
+    Cholesky in benchmarks/RESULTS.md). A square LeCun-normal matrix has
+    spectral radius about 1 too (the circular law)."""
 
     hidden: int
     out: int
@@ -34,7 +42,8 @@ class RecurrentQ(nn.Module):
     @nn.compact
     def __call__(self, h: jnp.ndarray, x: jnp.ndarray) -> tuple[jnp.ndarray, jnp.ndarray]:
         x = nn.relu(nn.Dense(self.hidden)(x))
-        h, _ = nn.GRUCell(features=self.hidden)(h, x)
+        gru = nn.GRUCell(features=self.hidden, recurrent_kernel_init=nn.initializers.lecun_normal())
+        h, _ = gru(h, x)
         return h, nn.Dense(self.out)(h)
 
 

@@ -223,6 +223,12 @@ def test_runner_checkpoint_round_trip(trained, tmp_path):
     assert it == 16 and runs.leaves_equal(restored, after)
 
 
+def test_seed_vmapped_init_runs_no_lapack_factorisation(learner):
+    # Orthogonal GRU init (a QR) vmapped over seeds deadlocked jaxlib's CPU LAPACK (networks.RecurrentQ).
+    hlo = jax.jit(jax.vmap(learner.init)).lower(jax.random.split(jax.random.key(0), 5)).as_text()
+    assert "geqrf" not in hlo and "lapack" not in hlo.lower()
+
+
 def test_act_threads_the_carry(learner, env, trained):
     params = common.seed_slice(trained[0].params, 0)
     state = jax.jit(env.reset)(jax.random.key(1))

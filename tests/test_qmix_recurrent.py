@@ -124,6 +124,12 @@ def test_smoke_vmapped_losses_finite_and_params_move(trained):
     assert after.hidden.shape == (2, TINY.num_envs, 2, TINY.rnn_hidden)
 
 
+def test_seed_vmapped_init_runs_no_lapack_factorisation(learner):
+    # Orthogonal GRU init (a QR) vmapped over seeds deadlocked jaxlib's CPU LAPACK (networks.RecurrentQ).
+    hlo = jax.jit(jax.vmap(learner.init)).lower(jax.random.split(jax.random.key(0), 5)).as_text()
+    assert "geqrf" not in hlo and "lapack" not in hlo.lower()
+
+
 def test_act_threads_the_carry(learner, env, trained):
     params = common.seed_slice(trained[0].params, 0).agent  # what policy_params gives
     state = jax.jit(env.reset)(jax.random.key(1))
