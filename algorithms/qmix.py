@@ -87,8 +87,13 @@ class Config:
     """Exploration epsilon after the decay (also used by non-greedy `act`)."""
     eps_decay_steps: int = 50_000
     """Env steps (summed over the batch) of the linear epsilon decay."""
-    target_update_interval: int = 50
-    """Gradient steps between target-network updates."""
+    target_update_interval: int = 250
+    """Gradient steps between target-network updates: 250 at one update per 4
+    env steps copies every 1000 env steps, IQL's interval. Measured on
+    navigation-2-v1, 5 seeds (benchmarks/time_to_competence.py,
+    experiments/LEARNING.md): normalised score 0.53 (worst seed 0.49) at 200k
+    env steps and 0.66 at 324k with 250, against 0.41 and 0.57 with 50 (a
+    copy every 200 env steps)."""
     tau: float = 1.0
     """Polyak weight of a target update; 1 copies the online networks."""
     max_grad_norm: float = 10.0

@@ -16,6 +16,12 @@ from algorithms import common
 FRESH = 10**6
 """Folded into each seed's evaluation key: episodes no train.py evaluation played."""
 
+SEEDS = (0, 1, 2, 3, 4)
+"""The first seed set of every learning test, fixed before the first run."""
+SECOND_SEEDS = (918392, 585097, 532485, 905023, 473402)
+"""The check on seeds nobody picked: `np.random.default_rng(20261214).integers(100, 10**6, 5)`,
+drawn once (the date the rule was written) before any learner ran on them."""
+
 
 def train_and_score(algo: str, algo_cfg, task: str, steps: int, seeds, runs_dir, episodes: int = 64) -> dict:
     """`{"return", "random_return", "scripted_return", "normalised_score"}` as

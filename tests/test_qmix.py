@@ -129,18 +129,16 @@ def test_smoke(learner, env):
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(
-    strict=True,
-    raises=AssertionError,
-    reason="measured mean 0.43 (worst seed 0.31) at 200k env steps: below the 0.5 target",
-)
-def test_qmix_learns_navigation_2(tmp_path):
-    """Seeds 0-4 (fixed before the first run) vmapped, 200k env steps each, the
-    default Config (the paper's lr 1e-4; 16 updates per 64 env steps), each
-    seed's greedy policy scored on 64 fresh episodes against random (0) and the
-    scripted controller (1). The target: mean >= 0.5. Measured with
-    experiments/probe.py on other episodes: mean 0.43, worst 0.31 (376 s at
-    load 5), so this is an expected failure until QMIX gets there; an
-    unexpected pass fails the run."""
-    out = learning.train_and_score("qmix", qmix.Config(), "navigation-2", 200_000, (0, 1, 2, 3, 4), tmp_path)
+@pytest.mark.parametrize("seeds", [learning.SEEDS, learning.SECOND_SEEDS], ids=["seeds-0-4", "second-seeds"])
+def test_qmix_learns_navigation_2(tmp_path, seeds):
+    """5 seeds vmapped (the first set fixed before the first run, the second
+    drawn by rule: tests/learning.py), 200k env steps each, the default
+    Config (the paper's lr 1e-4; 16 updates per 64 env steps, a target copy
+    every 1000 env steps), each seed's greedy policy scored on 64 fresh
+    episodes against random (0) and the scripted controller (1). Pass: mean
+    normalised score >= 0.5, every seed >= 0.3. Measured (15:09-15:20 UTC, load
+    2-6): seeds 0-4 mean 0.544, worst 0.475; second seeds mean 0.573, worst
+    0.505 (661 s for both)."""
+    out = learning.train_and_score("qmix", qmix.Config(), "navigation-2", 200_000, seeds, tmp_path)
     assert out["normalised_score"].mean() >= 0.5, out
+    assert out["normalised_score"].min() >= 0.3, out
