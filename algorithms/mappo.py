@@ -309,7 +309,7 @@ class PPONet(nn.Module):
 
 class RecurrentPPONet(nn.Module):
     """The reference's recurrent actor/critic (R_Actor, R_Critic): the MLP of `PPONet`, a GRU
-    (orthogonal weights, zero biases), LayerNorm on its output, the output layer.
+    (LeCun-normal weights, see below; zero biases), LayerNorm on its output, the output layer.
     `(h [..., rnn_hidden], x [..., D]) -> (h', out [..., out])`."""
 
     features: Sequence[int]
@@ -324,8 +324,11 @@ class RecurrentPPONet(nn.Module):
         x = norm(x)
         for f in self.features:
             x = norm(nn.relu(nn.Dense(f, kernel_init=nn.initializers.orthogonal(math.sqrt(2.0)))(x)))
-        orth = nn.initializers.orthogonal()
-        h, y = nn.GRUCell(self.rnn_hidden, kernel_init=orth, recurrent_kernel_init=orth)(h, x)
+        # LeCun-normal GRU kernels, not the reference's orthogonal ones: train.py
+        # vmaps init over seeds, and jaxlib's batched CPU QR deadlocked there
+        # (algorithms/networks.py, RecurrentQ).
+        lecun = nn.initializers.lecun_normal()
+        h, y = nn.GRUCell(self.rnn_hidden, kernel_init=lecun, recurrent_kernel_init=lecun)(h, x)
         return h, nn.Dense(self.out, kernel_init=nn.initializers.orthogonal(self.out_gain))(norm(y))
 
 
