@@ -50,13 +50,16 @@ class Config:
     """Envs stepped in parallel during collection."""
     rollout_steps: int = 10
     """Env steps per env per iteration."""
-    updates_per_iteration: int = 10
+    updates_per_iteration: int = 40
     """Gradient updates of each level per iteration, each on its own sampled batch:
-    with the defaults one per 16 env steps. Measured on navigation-2-v1, 5 seeds,
-    200k env steps (experiments/LEARNING.md): normalised score 0.64 (worst seed
-    0.54) with 10; with 1 (one per 160 env steps, each transition sampled about
-    1.6 times before the 10,000-transition buffer overwrote it) one seed in five
-    learned."""
+    with the defaults one per 4 env steps, IQL's and QMIX's ratio. Measured on
+    navigation-2-v1, 5 seeds (benchmarks/time_to_competence.py,
+    experiments/LEARNING.md): normalised score 0.73 (worst seed 0.70) at 200k
+    env steps with 40; 0.62 (0.50) with 10, which reaches 0.7 only at 324k env
+    steps but, at a quarter of the update cost, in fewer wall-clock seconds
+    (376 s against 952 s, on a shared machine); with 1 (one per 160 env steps,
+    each transition sampled about 1.6 times before the 10,000-transition
+    buffer overwrote it) one seed in five learned."""
     high_level_period: int = 10
     """c: the high level re-assigns an agent's sub-task after this many steps."""
     smdp: bool = False

@@ -154,7 +154,15 @@ def test_make_learner_needs_subtask_api():
 
 def test_smoke_losses_finite_and_params_change(env):
     # c = 2 and 8-step episodes: each env makes a decision at steps 0, 2, 4, 6 of every episode.
-    cfg = hmaac.Config(num_envs=4, rollout_steps=5, high_level_period=2, batch_size=16, buffer_size=200, lr=1e-3)
+    cfg = hmaac.Config(
+        num_envs=4,
+        rollout_steps=5,
+        updates_per_iteration=2,
+        high_level_period=2,
+        batch_size=16,
+        buffer_size=200,
+        lr=1e-3,
+    )
     learner = hmaac.make_learner(cfg, env)
     assert learner.steps_per_iteration == 20
     runner0 = jax.jit(learner.init)(jax.random.key(0))
@@ -192,7 +200,9 @@ def test_smoke_losses_finite_and_params_change(env):
 
 
 def test_flat_ablation_trains_the_low_level_on_the_env_reward(env):
-    cfg = hmaac.Config(num_envs=4, rollout_steps=5, batch_size=16, buffer_size=200, lr=1e-3, flat=True)
+    cfg = hmaac.Config(
+        num_envs=4, rollout_steps=5, updates_per_iteration=2, batch_size=16, buffer_size=200, lr=1e-3, flat=True
+    )
     learner = hmaac.make_learner(cfg, env)
     runner0 = jax.jit(learner.init)(jax.random.key(0))
     iterate = jax.jit(learner.iterate)
@@ -212,20 +222,17 @@ def test_flat_ablation_trains_the_low_level_on_the_env_reward(env):
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(
-    strict=True,
-    raises=AssertionError,
-    reason="measured mean 0.64 (worst seed 0.54) at 200k env steps: below the 0.7 target",
-)
-def test_learns_navigation_2(tmp_path):
-    """Seeds 0-4 (fixed before the first run) vmapped, 200k env steps each, the
-    default Config (the paper's lr 1e-4, gamma 0.95, buffers of 10,000; 10
-    updates per 160 env steps), each seed's greedy hierarchy scored on 64
-    fresh episodes against random (0) and the scripted controller (1). The
-    target: mean >= 0.7 and every seed >= 0.4. Measured with
-    experiments/probe.py on other episodes: mean 0.64, worst 0.54 (1045 s at
-    load 7-15), so this is an expected failure until HMaAC gets there; an
-    unexpected pass fails the run, so the marker goes when it does."""
-    out = learning.train_and_score("hmaac", hmaac.Config(), "navigation-2", 200_000, (0, 1, 2, 3, 4), tmp_path)
+@pytest.mark.parametrize("seeds", [learning.SEEDS, learning.SECOND_SEEDS], ids=["seeds-0-4", "second-seeds"])
+def test_learns_navigation_2(tmp_path, seeds):
+    """5 seeds vmapped (the first set fixed before the first run, the second
+    drawn by rule: tests/learning.py), 200k env steps each, the default
+    Config (the paper's lr 1e-4, gamma 0.95, buffers of 10,000; 40 updates
+    per 160 env steps), each seed's greedy hierarchy scored on 64 fresh
+    episodes against random (0) and the scripted controller (1). Pass: mean
+    >= 0.7 and every seed >= 0.4. Measured (2026-12-14 15:20-15:48 UTC, load
+    1.6-4): seeds 0-4 mean 0.745, worst 0.700 (train.py 801 s); second seeds
+    mean 0.768, worst 0.698 (1442 s for both)."""
+    out = learning.train_and_score("hmaac", hmaac.Config(), "navigation-2", 200_000, seeds, tmp_path)
+    assert out["normalised_score"].mean() >= 0.7, out
     assert out["normalised_score"].min() >= 0.4, out
     assert out["normalised_score"].mean() >= 0.7, out
