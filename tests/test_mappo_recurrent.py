@@ -132,7 +132,9 @@ def test_chunked_unroll_reproduces_the_rollout(rollouts, learner, which):
     assert np.abs(np.asarray(wrong - data.value)).max() > 1e-4
 
 
-@pytest.mark.parametrize("module", [mappo, ippo])
+# IPPO is MAPPO with a local value input (tests/test_mappo.py smokes it); its
+# recurrent smoke run goes with the slow tests to keep the default suite short.
+@pytest.mark.parametrize("module", [mappo, pytest.param(ippo, marks=pytest.mark.slow)])
 def test_smoke_two_seeds(env, module):
     """Three iterations of two seeds vmapped, as train.py runs them: losses finite, every
     parameter (the GRUs included) moves, and (MAPPO) greedy evaluation threads the policy carry."""
@@ -217,6 +219,7 @@ def tiny_cfg(runs_dir, name) -> train.TrainConfig:
     )
 
 
+@pytest.mark.slow  # the feed-forward resume is in the default suite (tests/test_mappo.py)
 def test_train_py_resume_gives_the_same_run(tmp_path, monkeypatch):
     whole = train.main(tiny_cfg(tmp_path, "whole"), TINY)
     _, algo_cfg = train.load_config(whole.run_dir)

@@ -402,13 +402,15 @@ def test_sharded_run_matches_one_device(uninterrupted, tmp_path):
 
 
 @pytest.mark.slow
-def test_iql_learns_navigation_2(tmp_path):
-    """Seeds 0-4 (fixed before the first run) vmapped, 200k env steps each, the
+@pytest.mark.parametrize("seeds", [learning.SEEDS, learning.SECOND_SEEDS], ids=["seeds-0-4", "second-seeds"])
+def test_iql_learns_navigation_2(tmp_path, seeds):
+    """5 seeds vmapped (seeds 0-4 fixed before the first run; the second set
+    drawn by rule, tests/learning.py), 200k env steps each, the
     default Config (the paper's lr 1e-4; 4 gradient steps per 16 env steps,
     experiments/LEARNING.md), each seed's greedy policy scored on 64 fresh
     episodes. Pass: mean normalised score >= 0.5, every seed >= 0.3.
     Measured with experiments/probe.py on other episodes: mean 0.65, worst
     0.54, 392 s at load 7."""
-    out = learning.train_and_score("iql", iql.Config(), "navigation-2", 200_000, (0, 1, 2, 3, 4), tmp_path)
+    out = learning.train_and_score("iql", iql.Config(), "navigation-2", 200_000, seeds, tmp_path)
     assert out["normalised_score"].mean() >= 0.5, out
     assert out["normalised_score"].min() >= 0.3, out
