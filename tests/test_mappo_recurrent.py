@@ -132,9 +132,10 @@ def test_chunked_unroll_reproduces_the_rollout(rollouts, learner, which):
     assert np.abs(np.asarray(wrong - data.value)).max() > 1e-4
 
 
-# IPPO is MAPPO with a local value input (tests/test_mappo.py smokes it); its
-# recurrent smoke run goes with the slow tests to keep the default suite short.
-@pytest.mark.parametrize("module", [mappo, pytest.param(ippo, marks=pytest.mark.slow)])
+# Slow (20 s each): the rollout and chunk-unroll tests above check the recurrent
+# path in the default suite; these seed-vmapped runs of iterate go with -m slow.
+@pytest.mark.slow
+@pytest.mark.parametrize("module", [mappo, ippo])
 def test_smoke_two_seeds(env, module):
     """Three iterations of two seeds vmapped, as train.py runs them: losses finite, every
     parameter (the GRUs included) moves, and (MAPPO) greedy evaluation threads the policy carry."""
