@@ -410,7 +410,8 @@ def test_iql_learns_navigation_2(tmp_path, seeds):
     experiments/LEARNING.md), each seed's greedy policy scored on 64 fresh
     episodes. Pass: mean normalised score >= 0.5, every seed >= 0.3.
     Measured with experiments/probe.py on other episodes: mean 0.65, worst
-    0.54, 392 s at load 7."""
+    0.54, 392 s at load 7; this test on the second seeds (2026-12-14 16:29 UTC,
+    load 1-2): mean 0.673, worst 0.567, 167 s."""
     out = learning.train_and_score("iql", iql.Config(), "navigation-2", 200_000, seeds, tmp_path)
     assert out["normalised_score"].mean() >= 0.5, out
     assert out["normalised_score"].min() >= 0.3, out
