@@ -284,7 +284,8 @@ def test_recurrent_iql_learns_navigation_2(tmp_path):
     per gradient step, the feed-forward learner's 4 gradient steps per 16
     env steps), each seed's greedy policy scored on 64 fresh episodes
     against random (0) and the scripted controller (1). Pass: mean
-    normalised score >= 0.4. Not measured yet: this test has not been run."""
+    normalised score >= 0.4. Measured (2026-12-14 16:39 UTC, load 1-1.4): mean
+    0.494, worst seed 0.382, train.py 490 s."""
     out = learning.train_and_score(
         "iql", iql.Config(recurrent=True), "navigation-2", 200_000, (0, 1, 2, 3, 4), tmp_path
     )
