@@ -547,39 +547,33 @@ class MAPPO:
         episode starts, and where the unroll takes the stored state (each chunk's first step
         and each rollout's first step)."""
         c = self.config
-        if not c.recurrent:
 
-            def flat(x):
-                return x.reshape((-1,) + x.shape[3:])
-
-            return Sample(
-                actor_in=flat(traj.actor_in),
-                value_in=flat(traj.value_in),
-                action=flat(traj.action),
-                log_prob=flat(traj.log_prob),
-                value=flat(traj.value),
-                advantage=flat(advantage),
-                target=flat(target),
-            )
+        def flat(x):  # [T, E, A, ...] -> [T E A, ...]
+            return x.reshape((-1,) + x.shape[3:])
 
         def chunks(x):  # [T, E, A, ...] -> [E, A, T, ...] -> [C, L, ...]
             x = jnp.moveaxis(x, 0, 2)
             return x.reshape((-1, c.data_chunk_length) + x.shape[3:])
 
+        cut = chunks if c.recurrent else flat
+        sample = Sample(
+            actor_in=cut(traj.actor_in),
+            value_in=cut(traj.value_in),
+            action=cut(traj.action),
+            log_prob=cut(traj.log_prob),
+            value=cut(traj.value),
+            advantage=cut(advantage),
+            target=cut(target),
+        )
+        if not c.recurrent:
+            return sample
         shape = traj.action.shape  # [T, E, A]
         # An episode starts at step t where step t - 1 ended one; the first step of the rollout
         # takes its stored state (zeroed at collection if it began an episode).
         start = jnp.concatenate([jnp.zeros_like(traj.done[:1]), traj.done[:-1]])
         start = jnp.broadcast_to(start[..., None], shape)
         restart = jnp.broadcast_to((jnp.arange(shape[0]) == 0)[:, None, None], shape)
-        return Sample(
-            actor_in=chunks(traj.actor_in),
-            value_in=chunks(traj.value_in),
-            action=chunks(traj.action),
-            log_prob=chunks(traj.log_prob),
-            value=chunks(traj.value),
-            advantage=chunks(advantage),
-            target=chunks(target),
+        return sample._replace(
             hidden=jax.tree.map(chunks, traj.hidden),
             start=chunks(start),
             restart=chunks(restart).at[:, 0].set(True),
