@@ -28,6 +28,7 @@ from __future__ import annotations
 import copy
 import functools
 import os
+import threading
 from collections.abc import Callable
 from typing import Protocol
 
@@ -202,6 +203,12 @@ class NativeBackend:
         self.nthread = nthread or os.cpu_count() or 1
         self._datas = [mujoco.MjData(mj_model) for _ in range(self.nthread)]
         self._rollout = rollout.Rollout(nthread=self.nthread)
+        # MuJoCo's rollout thread pool and the MjData above are not thread-safe:
+        # two host calls at once (two Python threads stepping one env, or two
+        # programs JAX runs at once) crashed in `_rollout` with a segfault.
+        # The lock makes them take turns; uncontended it costs well under a
+        # microsecond of a step's milliseconds.
+        self._lock = threading.Lock()
         # Only the last physics step's sensors reach `Physics`, and contact
         # sensors are not free (22 of navigation-15's 94 us per step: each of
         # the 105 bumper sensors scans every contact). Without a warm start no
@@ -243,14 +250,15 @@ class NativeBackend:
         control = np.repeat(np.reshape(np.asarray(ctrl, np.float64), (nbatch, 1, m.nu)), self.n_substeps, axis=1)
         cold = np.zeros((nbatch, m.nv))
         chunk = rollout_chunk(nbatch, self.nthread)
-        if self._quiet is not None:
-            before, _ = self._rollout.rollout(
-                self._quiet, self._datas, state, control[:, :-1], initial_warmstart=cold, chunk_size=chunk
+        with self._lock:
+            if self._quiet is not None:
+                before, _ = self._rollout.rollout(
+                    self._quiet, self._datas, state, control[:, :-1], initial_warmstart=cold, chunk_size=chunk
+                )
+                state, control = before[:, -1], control[:, -1:]
+            out_state, out_sens = self._rollout.rollout(
+                m, self._datas, state, control, initial_warmstart=cold, chunk_size=chunk
             )
-            state, control = before[:, -1], control[:, -1:]
-        out_state, out_sens = self._rollout.rollout(
-            m, self._datas, state, control, initial_warmstart=cold, chunk_size=chunk
-        )
         out = np.concatenate([out_state[:, -1], out_sens[:, -1]], axis=1).astype(np.float32)
         return out.reshape(batch_shape + out.shape[-1:])
 
@@ -261,14 +269,15 @@ class NativeBackend:
         batch_shape = np.shape(state)[:-1]
         nbatch = int(np.prod(batch_shape))
         state = np.asarray(state, np.float64).reshape(nbatch, self._nstate)
-        _, sens = self._rollout.rollout(
-            m,
-            self._datas,
-            state,
-            np.zeros((nbatch, 1, m.nu)),
-            initial_warmstart=np.zeros((nbatch, m.nv)),
-            chunk_size=rollout_chunk(nbatch, self.nthread),
-        )
+        with self._lock:
+            _, sens = self._rollout.rollout(
+                m,
+                self._datas,
+                state,
+                np.zeros((nbatch, 1, m.nu)),
+                initial_warmstart=np.zeros((nbatch, m.nv)),
+                chunk_size=rollout_chunk(nbatch, self.nthread),
+            )
         out = np.concatenate([state, sens[:, 0]], axis=1).astype(np.float32)
         return out.reshape(batch_shape + out.shape[-1:])
 

@@ -57,6 +57,39 @@ def test_thread_count_does_not_change_the_batch():
     assert float(jnp.abs(out[1][0][-1] - out[1][0][0]).max()) > 0.01  # the robots moved
 
 
+def test_one_env_stepped_from_several_threads_at_once():
+    """Python threads (or programs JAX runs at once) may call one env's C
+    engine together; MuJoCo's rollout pool is not thread-safe, and before the
+    backend's lock this crashed in `_rollout` with a segfault. Each thread
+    must get the single-threaded result, bit for bit."""
+    import threading
+
+    env = mt.make("navigation-2", backend="native", check_actions=False)
+    batch = mt.wrappers.batched(env, 8)
+
+    def run(key):
+        def body(s, k):
+            return batch.step(s, jax.random.randint(k, (8, 2), 0, 5)), None
+
+        return jax.lax.scan(body, batch.reset(key), jax.random.split(key, 50))[0].physics.qpos
+
+    run = jax.jit(run)
+    want = np.asarray(run(jax.random.key(0)))
+    got = []
+
+    def worker():
+        got.extend(np.asarray(run(jax.random.key(0))) for _ in range(8))
+
+    threads = [threading.Thread(target=worker) for _ in range(3)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    assert len(got) == 24
+    for g in got:
+        np.testing.assert_array_equal(g, want)
+
+
 @pytest.mark.parametrize("task", SMALLEST)
 def test_seed_zero_is_an_ordinary_seed(task):
     _registered(task)
