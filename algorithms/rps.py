@@ -83,9 +83,17 @@ class Config(qmix.Config):
     l1_coef: float = 0.01
     """lambda: weight of the L1 penalty on the individual utilities (eq. 16;
     the seed gives no value; a choice)."""
-    alpha: float = 0.1
+    alpha: float = 0.01
     """Scale of the intrinsic reward in the TD target (eq. 15's alpha; the seed
-    gives no value; a choice)."""
+    gives no value). r^I is a distance in observation units, about 0.5 per
+    step on foraging-small-2 once the VAE has trained, while the food reward
+    is about 0.03 per agent step for the scripted controller and 0.005 for a
+    random one: at 0.1 the curiosity term outweighed the task tenfold and R-PS
+    fell below random (-0.18 at 75k env steps on foraging-small-4). Measured
+    on foraging-small-2-v1, 5 seeds, `num_roles=2` (benchmarks/RESULTS.md,
+    time to competence): normalised score at 200k env steps 0.17 (worst seed
+    0.10) with 0.01, 0.20 (0.12) with 0, the same within the seeds' spread.
+    0.01 keeps the seed's term at a weight measured not to decide the result."""
     kmeans_restarts: int = 8
     """K-means runs from different k-means++ seeds; the lowest inertia wins
     (not in the seed; a choice)."""

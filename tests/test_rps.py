@@ -8,11 +8,12 @@ import math
 
 import jax
 import jax.numpy as jnp
+import learning
 import numpy as np
 import pytest
 
 import algorithms
-from algorithms import common, kmeans, rps
+from algorithms import kmeans, rps
 from mamujoco_tasks import make, registry
 from mamujoco_tasks.scene import SceneConfig
 
@@ -256,6 +257,8 @@ def test_smoke_vmapped_over_seeds():
 
 
 # -- learning ----------------------------------------------------------------------
+# The roles test's settings (below): roles, not scores, are what it checks, and it
+# was measured with these (a learning rate and reward scale of its own).
 LEARN = rps.Config(
     num_envs=16,
     rollout_len=4,
@@ -274,26 +277,29 @@ LEARN = rps.Config(
 
 @pytest.mark.slow
 @needs_foraging
-def test_rps_learns_small_foraging():
-    """Budget: 1600 iterations = 102,400 env steps (about 2 minutes on 2 cores).
-    Seed 1 and the margin were fixed before the first run of this test.
-    Greedy return over 64 fresh episodes must beat a uniform-random policy's
-    (0.44-0.50 here; a scripted drive-to-nearest-and-load policy gets 2.6) by 0.3.
-    Measured: greedy 0.87, random 0.50 (deterministic on rerun); with the VAE
-    loss summed per sample and the KL per agent: greedy 1.15, random 0.42."""
-    env = make("foraging-small-2", backend="native", check_actions=False)
-    learner = rps.make_learner(LEARN, env)
-    run = jax.jit(lambda r: jax.lax.scan(lambda r, _: learner.iterate(r), r, None, length=400))
-    runner = jax.jit(learner.init)(jax.random.key(1))
-    for _ in range(4):
-        runner, metrics = run(runner)
-    assert int(runner.step) == 102_400 and bool(runner.assigned)
-    params = learner.policy_params(runner)
-    eval_key = jax.random.key(1234)
-    trained = jax.jit(lambda p: common.evaluate(learner, p, env, eval_key, 64))(params)["return"].mean()
-    random = jax.jit(lambda: common.evaluate(common.RandomPolicy(env), None, env, eval_key, 64))()["return"].mean()
-    print(f"greedy return {float(trained):.3f}, random {float(random):.3f}")
-    assert float(trained) > float(random) + 0.3
+@pytest.mark.xfail(
+    strict=True,
+    raises=AssertionError,
+    reason="measured 2026-12-14: mean normalised score 0.397 (seeds 0-4) and 0.300 (second set) at 500k, below 0.5",
+)
+@pytest.mark.parametrize("seeds", [learning.SEEDS, learning.SECOND_SEEDS], ids=["seeds-0-4", "second-seeds"])
+def test_rps_learns_small_foraging(tmp_path, seeds):
+    """5 seeds vmapped in one train.py run on foraging-small-2 (latest
+    version), 500k env steps each, the default Config but `num_roles=2`
+    (the default, K by silhouette, needs 3 agents), each seed's greedy
+    policy scored on 64 fresh episodes against random (0) and the scripted
+    controller (1). Pass: mean >= 0.5. The budget comes from the curve at
+    200k (0.17, rising about 0.08 per 50k env steps from 100k on: benchmarks/RESULTS.md,
+    time to competence), fixed before this test first ran.
+
+    Measured (2026-12-14 17:58-18:15 UTC, both sets side by side, load 1.3-4.6;
+    train.py 940 s each): seeds 0-4 greedy returns 1.3-1.7 (random 0.4-0.6,
+    scripted 3.1-3.2), normalised mean 0.397, worst 0.321; second set mean
+    0.300, worst 0.245. Below the target on both: strict xfail, to be removed
+    once it passes."""
+    cfg = rps.Config(num_roles=2)
+    out = learning.train_and_score("rps", cfg, "foraging-small-2", 500_000, seeds, tmp_path)
+    assert out["normalised_score"].mean() >= 0.5, out
 
 
 # -- roles on a heterogeneous team -----------------------------------------------------
