@@ -235,4 +235,17 @@ def test_learns_navigation_2(tmp_path, seeds):
     out = learning.train_and_score("hmaac", hmaac.Config(), "navigation-2", 200_000, seeds, tmp_path)
     assert out["normalised_score"].mean() >= 0.7, out
     assert out["normalised_score"].min() >= 0.4, out
-    assert out["normalised_score"].mean() >= 0.7, out
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("seeds", [learning.SEEDS, learning.SECOND_SEEDS], ids=["seeds-0-4", "second-seeds"])
+def test_learns_coverage_2x5(tmp_path, seeds):
+    """The same measure on coverage-2x5 (2 pan-tilt sensors, 5 moving
+    targets; latest version): 5 seeds vmapped, 200k env steps each, the
+    default Config, 64 fresh episodes per seed. Pass: mean >= 0.5.
+    Measured (2026-12-14 18:16-18:43 UTC, both sets side by side with a
+    third run, load 4-5; train.py about 1550 s each): seeds 0-4 mean 0.655,
+    worst 0.584 (greedy 100-111, random 42-54, scripted 133-138); second
+    set mean 0.662, worst 0.637."""
+    out = learning.train_and_score("hmaac", hmaac.Config(), "coverage-2x5", 200_000, seeds, tmp_path)
+    assert out["normalised_score"].mean() >= 0.5, out
