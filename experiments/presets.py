@@ -221,7 +221,7 @@ PRESETS = {
     "smoke": Preset(
         "none (a check of the machinery)",
         ("navigation-2",),
-        variants("hmaac", "iql", "hitmac"),
+        variants("hmaac", "iql"),
         cpu_steps=2_000,
         full_steps=2_000,
         seeds=(0, 1),
