@@ -9,6 +9,7 @@ import time
 
 import jax
 import numpy as np
+import pytest
 
 import train
 from algorithms import common
@@ -21,6 +22,8 @@ SEEDS = (0, 1, 2, 3, 4)
 SECOND_SEEDS = (918392, 585097, 532485, 905023, 473402)
 """The check on seeds nobody picked: `np.random.default_rng(20261214).integers(100, 10**6, 5)`,
 drawn once (the date the rule was written) before any learner ran on them."""
+BOTH_SEED_SETS = pytest.mark.parametrize("seeds", [SEEDS, SECOND_SEEDS], ids=["seeds-0-4", "second-seeds"])
+"""A learning test's `seeds` argument: each test runs once on each set."""
 
 
 def train_and_score(algo: str, algo_cfg, task: str, steps: int, seeds, runs_dir, episodes: int = 64) -> dict:

@@ -222,7 +222,7 @@ def test_flat_ablation_trains_the_low_level_on_the_env_reward(env):
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("seeds", [learning.SEEDS, learning.SECOND_SEEDS], ids=["seeds-0-4", "second-seeds"])
+@learning.BOTH_SEED_SETS
 def test_learns_navigation_2(tmp_path, seeds):
     """5 seeds vmapped (the first set fixed before the first run, the second
     drawn by rule: tests/learning.py), 200k env steps each, the default
@@ -238,7 +238,7 @@ def test_learns_navigation_2(tmp_path, seeds):
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("seeds", [learning.SEEDS, learning.SECOND_SEEDS], ids=["seeds-0-4", "second-seeds"])
+@learning.BOTH_SEED_SETS
 def test_learns_coverage_2x5(tmp_path, seeds):
     """The same measure on coverage-2x5 (2 pan-tilt sensors, 5 moving
     targets; latest version): 5 seeds vmapped, 200k env steps each, the

@@ -129,7 +129,7 @@ def test_smoke(learner, env):
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("seeds", [learning.SEEDS, learning.SECOND_SEEDS], ids=["seeds-0-4", "second-seeds"])
+@learning.BOTH_SEED_SETS
 def test_qmix_learns_navigation_2(tmp_path, seeds):
     """5 seeds vmapped (the first set fixed before the first run, the second
     drawn by rule: tests/learning.py), 200k env steps each, the default

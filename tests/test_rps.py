@@ -282,7 +282,7 @@ LEARN = rps.Config(
     raises=AssertionError,
     reason="measured 2026-12-14: mean normalised score 0.397 (seeds 0-4) and 0.300 (second set) at 500k, below 0.5",
 )
-@pytest.mark.parametrize("seeds", [learning.SEEDS, learning.SECOND_SEEDS], ids=["seeds-0-4", "second-seeds"])
+@learning.BOTH_SEED_SETS
 def test_rps_learns_small_foraging(tmp_path, seeds):
     """5 seeds vmapped in one train.py run on foraging-small-2 (latest
     version), 500k env steps each, the default Config but `num_roles=2`

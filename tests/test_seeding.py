@@ -2,6 +2,8 @@
 engine, whatever its thread count; seed 0 is an ordinary seed; different
 seeds give different initial scenes."""
 
+import threading
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -62,8 +64,6 @@ def test_one_env_stepped_from_several_threads_at_once():
     engine together; MuJoCo's rollout pool is not thread-safe, and before the
     backend's lock this crashed in `_rollout` with a segfault. Each thread
     must get the single-threaded result, bit for bit."""
-    import threading
-
     env = mt.make("navigation-2", backend="native", check_actions=False)
     batch = mt.wrappers.batched(env, 8)
 

@@ -402,7 +402,7 @@ def test_sharded_run_matches_one_device(uninterrupted, tmp_path):
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("seeds", [learning.SEEDS, learning.SECOND_SEEDS], ids=["seeds-0-4", "second-seeds"])
+@learning.BOTH_SEED_SETS
 def test_iql_learns_navigation_2(tmp_path, seeds):
     """5 seeds vmapped (seeds 0-4 fixed before the first run; the second set
     drawn by rule, tests/learning.py), 200k env steps each, the
