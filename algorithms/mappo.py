@@ -76,6 +76,7 @@ import jax.numpy as jnp
 import optax
 from flax import struct
 
+from algorithms import networks
 from mamujoco_tasks import core, wrappers
 
 ValueInput = Literal["agent_specific", "global", "local"]
@@ -303,8 +304,8 @@ class PPONet(nn.Module):
         norm = (lambda y: nn.LayerNorm(epsilon=1e-5)(y)) if self.layer_norm else (lambda y: y)
         x = norm(x)
         for f in self.features:
-            x = norm(nn.relu(nn.Dense(f, kernel_init=nn.initializers.orthogonal(math.sqrt(2.0)))(x)))
-        return nn.Dense(self.out, kernel_init=nn.initializers.orthogonal(self.out_gain))(x)
+            x = norm(nn.relu(nn.Dense(f, kernel_init=networks.orthogonal(math.sqrt(2.0)))(x)))
+        return nn.Dense(self.out, kernel_init=networks.orthogonal(self.out_gain))(x)
 
 
 class RecurrentPPONet(nn.Module):
@@ -323,13 +324,13 @@ class RecurrentPPONet(nn.Module):
         norm = (lambda y: nn.LayerNorm(epsilon=1e-5)(y)) if self.layer_norm else (lambda y: y)
         x = norm(x)
         for f in self.features:
-            x = norm(nn.relu(nn.Dense(f, kernel_init=nn.initializers.orthogonal(math.sqrt(2.0)))(x)))
-        # LeCun-normal GRU kernels, not the reference's orthogonal ones: train.py
-        # vmaps init over seeds, and jaxlib's batched CPU QR deadlocked there
-        # (algorithms/networks.py, RecurrentQ).
+            x = norm(nn.relu(nn.Dense(f, kernel_init=networks.orthogonal(math.sqrt(2.0)))(x)))
+        # LeCun-normal GRU kernels, not the reference's orthogonal ones: chosen
+        # when flax's QR-based orthogonal init deadlocked vmapped inits
+        # (networks.orthogonal), and the recurrent learner has run with them since.
         lecun = nn.initializers.lecun_normal()
         h, y = nn.GRUCell(self.rnn_hidden, kernel_init=lecun, recurrent_kernel_init=lecun)(h, x)
-        return h, nn.Dense(self.out, kernel_init=nn.initializers.orthogonal(self.out_gain))(norm(y))
+        return h, nn.Dense(self.out, kernel_init=networks.orthogonal(self.out_gain))(norm(y))
 
 
 # -- carries -----------------------------------------------------------------

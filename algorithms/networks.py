@@ -22,6 +22,47 @@ class MLP(nn.Module):
         return nn.Dense(self.out)(x)
 
 
+def orthonormal_columns(a: jnp.ndarray) -> jnp.ndarray:
+    """The Q of a's QR factorisation with R's diagonal positive, for `a [m, n]`,
+    m >= n, full column rank: Gram-Schmidt, each column orthogonalised twice
+    against the ones before it ("twice is enough", Giraud et al. 2005), in
+    plain XLA ops (no LAPACK call; see `orthogonal`)."""
+    n = a.shape[1]
+
+    def column(j, q):
+        v = jax.lax.dynamic_index_in_dim(a, j, axis=1, keepdims=False)
+        for _ in range(2):
+            v = v - q @ (q.T @ v)  # q's columns from j on are still zero
+        return jax.lax.dynamic_update_index_in_dim(q, v / jnp.sqrt(jnp.sum(v * v)), j, axis=1)
+
+    return jax.lax.fori_loop(0, n, column, jnp.zeros_like(a))
+
+
+def orthogonal(scale: float = 1.0) -> nn.initializers.Initializer:
+    """flax's `nn.initializers.orthogonal(scale)` (Saxe et al. 2014: a
+    Gaussian matrix's Q, signs fixed by R's diagonal, so Haar-distributed),
+    for 2-D kernels, without its QR factorisation. jaxlib 0.10's batched CPU
+    LAPACK kernels hand their batch to the XLA thread pool they run on and
+    block until it is done, so when as many of them run at once as the pool
+    has threads (two on a 2-core machine), the process hangs. `train.py` vmaps
+    `init` over seeds, which batches every layer's QR; MAPPO's 5-seed
+    `init` on coverage-4x5 hung so (gdb: both `tf_XLAEigen` workers in
+    `jax::ParallelBatchMap` under `lapack_sorgqr_ffi`), as RecurrentQ's GRU
+    init had on 2 seeds before. It draws the same Gaussian matrix from the
+    key as flax does, so its kernels equal flax's to float rounding."""
+
+    def init(key, shape, dtype=jnp.float32):
+        if len(shape) != 2:
+            raise ValueError(f"orthogonal: expected a 2-D kernel shape, got {shape}")
+        rows, cols = shape
+        a = jax.random.normal(key, (max(rows, cols), min(rows, cols)), jnp.float32)
+        q = orthonormal_columns(a)
+        q = q.T if rows < cols else q
+        return (scale * q).astype(dtype)
+
+    return init
+
+
 class RecurrentQ(nn.Module):
     """A recurrent action-value network, EPyMARL's `RNNAgent`: Dense -> ReLU
     -> GRUCell -> Dense. One step: `(h [..., hidden], x [..., in]) -> (h'
@@ -29,11 +70,8 @@ class RecurrentQ(nn.Module):
     caller zeroes `h` where an episode starts.
 
     The recurrent kernels start LeCun-normal, as the input kernels, not
-    flax's orthogonal default: orthogonal init runs a QR factorisation, and
-    `train.py` vmaps `init` over seeds, where jaxlib's batched CPU LAPACK QR
-    deadlocked a 2-seed run (gdb: both XLA Eigen workers parked in
-    `ParallelBatchMap` under `lapack_sgeqrf_ffi`; the race of the MJX
-    Cholesky in benchmarks/RESULTS.md). A square LeCun-normal matrix has
+    flax's orthogonal default: that runs a QR factorisation, which deadlocked
+    a 2-seed run (see `orthogonal`). A square LeCun-normal matrix has
     spectral radius about 1 too (the circular law)."""
 
     hidden: int

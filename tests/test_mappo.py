@@ -140,6 +140,28 @@ def learner(env):
     return mappo.make_learner(SMOKE, env)
 
 
+def test_orthogonal_init_is_flaxs_without_a_qr():
+    import flax.linen as nn
+
+    from algorithms import networks
+
+    key = jax.random.key(7)
+    for shape in [(10, 4), (4, 10), (64, 64), (70, 5)]:
+        w = networks.orthogonal(1.4)(key, shape)
+        np.testing.assert_allclose(w, nn.initializers.orthogonal(1.4)(key, shape), atol=2e-6)
+        gram = w.T @ w if shape[0] >= shape[1] else w @ w.T
+        np.testing.assert_allclose(gram, 1.4**2 * np.eye(min(shape)), atol=1e-5)
+    with pytest.raises(ValueError, match="2-D kernel shape"):
+        networks.orthogonal()(key, (3, 3, 3))
+
+
+def test_seed_vmapped_init_runs_no_lapack_factorisation(learner):
+    # A batched CPU LAPACK QR (flax's orthogonal init) vmapped over seeds hung a
+    # 5-seed run on 2 cores (networks.orthogonal).
+    hlo = jax.jit(jax.vmap(learner.init)).lower(jax.random.split(jax.random.key(0), 5)).as_text()
+    assert "geqrf" not in hlo and "lapack" not in hlo.lower()
+
+
 def test_registered():
     assert algorithms.get("mappo") is mappo and algorithms.get("ippo") is ippo
     assert ippo.Config().value_input == "local" and mappo.Config().value_input == "agent_specific"
