@@ -53,6 +53,10 @@ class Args:
     """Env steps run (after compiling) before timing."""
     repeats: int = 3
     """Timed chunks per row; the best counts."""
+    seeds: int = 1
+    """Seeds vmapped side by side, as train.py and the experiment presets run
+    them; the rates are summed over seeds and the bare env runs at
+    num_envs x seeds."""
     results: str | None = None
     """Append the table, under its own heading, to this markdown file."""
     child: str | None = None
@@ -74,20 +78,21 @@ def measure(algo: str, task: str, a: Args) -> dict:
     iters = max(1, math.ceil(a.chunk_steps / spi))
     run_chunk = common.chunk_runner(learner)
     t0 = time.perf_counter()
-    runner = jax.jit(jax.vmap(learner.init))(common.seed_keys([0])[0])
+    runner = jax.jit(jax.vmap(learner.init))(common.seed_keys(list(range(a.seeds)))[0])
     runner, m = run_chunk(runner, iters)
     jax.block_until_ready(m)
     compile_s = time.perf_counter() - t0
-    done = iters * spi
+    done = iters * spi  # per seed
     while done < a.warmup_steps:
         runner, m = run_chunk(runner, iters)
         jax.block_until_ready(m)
         done += iters * spi
     losses_finite = bool(all(jax.numpy.isfinite(v).all() for k, v in m.items() if "loss" in k))
 
-    # The bare env: the same number of env steps, at the same batch, random actions.
+    # The bare env: the same number of env steps, at the same batch (all seeds'), random actions.
+    num_envs *= a.seeds
     benv = wrappers.batched(env, num_envs)
-    steps = max(1, math.ceil(iters * spi / num_envs))
+    steps = max(1, math.ceil(iters * spi * a.seeds / num_envs))
     n_agents, n_actions = env.num_agents, env.action_size
 
     def env_body(state, k):
@@ -111,12 +116,13 @@ def measure(algo: str, task: str, a: Args) -> dict:
         state, r = env_scan(state, jax.random.key(3 + i))
         jax.block_until_ready(r)
         env_s.append(time.perf_counter() - t)
-    train_sps = iters * spi / min(train_s)
+    train_sps = iters * spi * a.seeds / min(train_s)
     env_sps = steps * num_envs / min(env_s)
     return {
         "algo": algo,
         "task": task,
         "num_envs": num_envs,
+        "seeds": a.seeds,
         "steps_per_iteration": spi,
         "train_sps": train_sps,
         "env_sps": env_sps,
@@ -128,28 +134,39 @@ def measure(algo: str, task: str, a: Args) -> dict:
 
 
 def table(rows: list[dict]) -> str:
-    cols = ["algo", "task", "num_envs", "train env steps/s", "bare env steps/s", "ratio", "compile s", "peak RSS MiB"]
+    cols = [
+        "algo",
+        "task",
+        "seeds",
+        "envs (all seeds)",
+        "train env steps/s",
+        "bare env steps/s",
+        "ratio",
+        "compile s",
+        "peak RSS MiB",
+    ]
     lines = ["| " + " | ".join(cols) + " |", "|" + " --- |" * len(cols)]
     for r in rows:
         if "error" in r:
-            lines.append(f"| {r['algo']} | {r['task']} | {r['error']} | | | | | |")
+            lines.append(f"| {r['algo']} | {r['task']} | {r['error']} | | | | | | |")
             continue
         lines.append(
-            f"| {r['algo']} | {r['task']} | {r['num_envs']} | {r['train_sps']:,.0f} | {r['env_sps']:,.0f} | "
+            f"| {r['algo']} | {r['task']} | {r['seeds']} | {r['num_envs']} | "
+            f"{r['train_sps']:,.0f} | {r['env_sps']:,.0f} | "
             f"{r['ratio']:.2f} | {r['compile_s']:.0f} | {r['peak_rss_mib']:,.0f} |"
         )
     return "\n".join(lines)
 
 
 def main(a: Args) -> None:
+    sys.path.insert(0, ROOT)  # the project's packages, installed or not (the child too)
     if a.child is not None:
         algo, task = a.child.split(":")
         print("ROW " + json.dumps(measure(algo, task, a)), flush=True)
         return
-    for name in ("chunk_steps", "repeats"):
+    for name in ("chunk_steps", "repeats", "seeds"):
         if getattr(a, name) < 1:
             raise SystemExit(f"error: {name} must be >= 1, got {getattr(a, name)}")
-    sys.path.insert(0, ROOT)
     import algorithms
     from mamujoco_tasks import registry
 
@@ -167,7 +184,7 @@ def main(a: Args) -> None:
                 continue
             cmd = [sys.executable, os.path.abspath(__file__), "--child", f"{algo}:{task}"]
             cmd += ["--backend", a.backend, "--chunk-steps", str(a.chunk_steps)]
-            cmd += ["--warmup-steps", str(a.warmup_steps), "--repeats", str(a.repeats)]
+            cmd += ["--warmup-steps", str(a.warmup_steps), "--repeats", str(a.repeats), "--seeds", str(a.seeds)]
             proc = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True)
             row = next((json.loads(ln[4:]) for ln in proc.stdout.splitlines() if ln.startswith("ROW ")), None)
             if row is None:
@@ -184,12 +201,13 @@ def main(a: Args) -> None:
         section = (
             f"\n## Training speed (benchmarks/train_speed.py)\n\n"
             f"`{cmd.strip()}` on {platform.node()} ({os.cpu_count()} CPU threads, {a.backend} backend), {when}.\n"
-            "Env steps/s of one seed's `learner.iterate` (collection and updates) in a jitted `lax.scan`, "
+            f"Env steps/s of `learner.iterate` (collection and updates) of {a.seeds} vmapped seed(s), summed over "
+            "seeds, in a jitted `lax.scan`, "
             "best of "
             f"{a.repeats} chunks of about {a.chunk_steps} env steps after {a.warmup_steps} warm-up steps, next to the "
             "bare batched env (auto-reset, episode stats, random actions) at the same batch (the algorithm's "
-            "default num_envs); ratio = train / env, target >= 0.5. Compile s: init, compilation and the first "
-            "chunk. Peak RSS: `ru_maxrss` of the row's own "
+            "default num_envs times the seeds); ratio = train / env, target >= 0.5. Compile s: init, "
+            "compilation and the first chunk. Peak RSS: `ru_maxrss` of the row's own "
             "process (Python, XLA compilation and buffers included).\n\n" + text + "\n"
         )
         with open(a.results, "a") as f:

@@ -108,7 +108,9 @@ def make_specs(
     num_cpus: float = 1.0,
     num_gpus: float = 0.0,
     progress: bool = False,
+    tasks: tuple[str, ...] | None = None,
 ) -> list[RunSpec]:
+    """One RunSpec per (task, variant); `tasks` default to all of the preset's."""
     every = max(steps // preset.eval_points, 1)
     return [
         RunSpec(
@@ -128,7 +130,7 @@ def make_specs(
             num_gpus=num_gpus,
             progress=progress,
         )
-        for task in preset.tasks
+        for task in (preset.tasks if tasks is None else tasks)
         for v in preset.variants
     ]
 

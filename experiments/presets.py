@@ -7,9 +7,15 @@ Config overrides under its own label (`rps-no-l1` is `rps` with
 
 Budgets: `cpu_steps` is sized so that the preset's CPU version finishes in
 about 90 minutes on the project's 2-core machine (`estimate_minutes`, from
-the measured rates in `CPU_RATE`); `full_steps` is the paper's 5M env steps
-(seed section 4.1.2), for an accelerator or a cluster (`--full`). Both use
-5 seeds.
+each learner's measured rate in `CPU_RATE`); `full_steps` is the paper's 5M
+env steps (seed section 4.1.2), for an accelerator or a cluster (`--full`).
+Both use 5 seeds. Where the paper's whole range of agent counts does not fit
+90 minutes at any budget worth running (the foraging figures, whose MAAC
+trains at under 100 env steps/s here), the CPU version runs a subset of the
+tasks spread over the range (`cpu_tasks`); `--full` runs all of them. At
+these CPU budgets most learners are still near random on most tasks: the
+CPU versions check the machinery and show the start of each curve; the
+paper's claims need `--full`.
 
 What a preset reports (`measure`):
 - "return": the greedy-evaluation return summed over agents and over the
@@ -72,6 +78,14 @@ class Preset:
     """Greedy evaluations per run, evenly spaced (the points of each curve)."""
     eval_episodes: int = 10
     """Episodes per evaluation and seed."""
+    cpu_tasks: tuple[str, ...] | None = None
+    """The tasks of the CPU version, a subset of `tasks` spread over its range,
+    where all of `tasks` do not fit the CPU version's 90 minutes at a budget
+    that measures anything; None: all of `tasks`. `--full` runs all of them."""
+
+    def tasks_for(self, full: bool) -> tuple[str, ...]:
+        """The tasks of the `--full` grid or of the CPU version."""
+        return self.tasks if full or self.cpu_tasks is None else self.cpu_tasks
 
     def variant(self, label: str) -> Variant:
         for v in self.variants:
@@ -90,17 +104,31 @@ FORAGE_ALGOS = ("rps", "maac")
 
 
 # Measured training rates on the project's 2-core CPU machine (native
-# backend): env steps per second summed over the 5 vmapped seeds, at the
-# algorithm's default num_envs, for the reference agent count of each
-# family. Sources: benchmarks/RESULTS.md "Training speed" (1 seed: 1,860-2,230
-# on navigation-6, 1,130-1,200 on foraging-10, within 20% across
-# algorithms) and a 5-seed run of rps on foraging-10 (the rate of a vmapped
-# seed batch is that of one seed with a 5x env batch; the native env's rate
-# barely grows with the batch at 16 and above). Other agent counts scale as
-# 1/N (the env's cost is per robot). The machine is shared: these are
-# rates at moderate load; under heavy load runs take longer.
-CPU_RATE = {"navigation": (6, 1800.0), "coverage": (4, 1800.0), "foraging": (10, 1100.0)}
-"""family -> (reference agent count, env steps/s summed over 5 seeds)."""
+# backend), per algorithm: env steps per second summed over the 5 vmapped
+# seeds, at the algorithm's default num_envs, for the reference agent count
+# of each family, from `python benchmarks/train_speed.py --seeds 5
+# --chunk-steps 2000 --warmup-steps 2000 --repeats 2 --tasks TASK`
+# (benchmarks/RESULTS.md, "Training speed, 5 seeds"); MAAC's from forage-time's
+# own foraging-6 and foraging-9 runs (1,111 s and 1,770 s for 30k env steps x 5
+# seeds: 88 and 81 env steps/s at 10 agents; train_speed gave 68 at load 4).
+# The learners differ up
+# to 15-fold (HMaAC's 40 gradient steps per iteration, MAAC's batch of 1024
+# through an attention critic), so one rate per family misjudged presets by
+# hours. Other agent counts scale as 1/N (the env's and the per-agent
+# networks' cost is per robot). The machine was shared while they were
+# measured (load 2-4): these are rates at moderate load.
+CPU_RATE: dict[str, tuple[int, dict[str, float]]] = {
+    "navigation": (6, {"iql": 1957.0, "qmix": 1506.0, "hmaac": 288.0, "coma": 3154.0, "mappo": 1802.0}),
+    "coverage": (
+        4,
+        {"iql": 4395.0, "qmix": 3177.0, "hmaac": 533.0, "coma": 8404.0, "mappo": 4155.0, "hitmac": 2384.0},
+    ),
+    "foraging": (10, {"rps": 337.0, "maac": 84.0, "qmix": 843.0}),
+}
+"""family -> (reference agent count, algo -> training env steps/s summed over 5 seeds)."""
+EVAL_RATE: dict[str, float] = {"navigation": 3900.0, "coverage": 12700.0, "foraging": 1326.0}
+"""family -> bare env steps/s at the reference agent count and a 5-seed batch (the
+lowest of the rows above): greedy evaluation episodes are counted at this rate."""
 COMPILE_S = 60.0
 """Per run: env and learner construction, compilation of the chunk and of the
 evaluation: 10-30 s each on a quiet machine (benchmarks/RESULTS.md), 5x
@@ -128,36 +156,40 @@ def steps_for_minutes(preset: Preset, minutes: float = 90.0) -> int:
 
 
 def estimate_minutes(preset: Preset, steps: int | None = None, runnable: tuple[str, ...] | None = None) -> float:
-    """Wall minutes of `preset` on the CPU machine at `steps` per seed (default
-    `cpu_steps`), counting only variants whose algorithm is in `runnable`
+    """Wall minutes of `preset`'s CPU version (its `cpu_tasks`) on the CPU
+    machine at `steps` per seed (default `cpu_steps`), counting only variants whose algorithm is in `runnable`
     (default: every variant; pass algorithms.ALGORITHMS to leave out missing
-    ones). Per run: `COMPILE_S` + (training + evaluation env steps of all
-    seeds) / the task's `CPU_RATE` scaled by agent count; the evaluation
-    episodes count as env steps at the same rate."""
+    ones). Per run: `COMPILE_S` + training env steps of all seeds / the
+    algorithm's `CPU_RATE` on the task's family + evaluation env steps of all
+    seeds / the family's `EVAL_RATE`, both rates scaled by agent count.
+    Raises ValueError for a variant whose algorithm has no measured rate."""
     steps = preset.cpu_steps if steps is None else steps
     total = 0.0
-    for task in preset.tasks:
+    for task in preset.tasks_for(full=False):
         family = task.split("-")[0]
-        n_ref, rate = CPU_RATE[family]
-        rate *= n_ref / _agents(task)
+        n_ref, rates = CPU_RATE[family]
+        scale = n_ref / _agents(task)
         episode = _episode_length(family, preset.task_overrides)
         eval_steps = preset.eval_points * preset.eval_episodes * episode
         for v in preset.variants:
             if runnable is not None and v.algo not in runnable:
                 continue
-            total += COMPILE_S + (steps + eval_steps) * len(preset.seeds) / rate
+            if v.algo not in rates:
+                raise ValueError(f"estimate_minutes: no measured {family} training rate for {v.algo!r} (CPU_RATE)")
+            train_s = steps * len(preset.seeds) / (rates[v.algo] * scale)
+            total += COMPILE_S + train_s + eval_steps * len(preset.seeds) / (EVAL_RATE[family] * scale)
     return total / 60.0
 
 
 PRESETS = {
     # Fig. 7 plots the paper's own navigation reward (positive returns, a completion bonus).
-    "nav6": Preset("Fig. 7", ("navigation-paper-6",), variants(*NAV_ALGOS), cpu_steps=340_000, proposed="hmaac"),
-    "cov4x5": Preset("Fig. 8", ("coverage-4x5",), variants(*COV_ALGOS), cpu_steps=280_000, proposed="hmaac"),
+    "nav6": Preset("Fig. 7", ("navigation-paper-6",), variants(*NAV_ALGOS), cpu_steps=180_000, proposed="hmaac"),
+    "cov4x5": Preset("Fig. 8", ("coverage-4x5",), variants(*COV_ALGOS), cpu_steps=310_000, proposed="hmaac"),
     "cov-scale": Preset(
         "Fig. 10",
         tuple(f"coverage-{n}x5" for n in range(2, 6)),
         variants(*COV_ALGOS),
-        cpu_steps=50_000,
+        cpu_steps=60_000,
         proposed="hmaac",
         eval_points=10,
     ),
@@ -165,7 +197,8 @@ PRESETS = {
         "Fig. 11",
         tuple(f"foraging-{n}" for n in range(7, 16)),
         variants(*FORAGE_ALGOS),
-        cpu_steps=30_000,
+        cpu_steps=20_000,
+        cpu_tasks=("foraging-7", "foraging-11", "foraging-15"),
         proposed="rps",
         measure="food_per_100",
         eval_points=5,
@@ -175,8 +208,11 @@ PRESETS = {
         tuple(f"foraging-{n}" for n in (6, 9, 12, 15)),
         variants(*FORAGE_ALGOS),
         # Enough training to pass R-PS's pre-training (20k env steps) with a
-        # filled buffer, so the timed update is the one it runs from then on.
+        # filled buffer, so the timed update is the one it runs from then on:
+        # the measure, not the clock, sets this budget. The CPU version's three
+        # agent counts took 96 minutes here (experiments/RESULTS.md).
         cpu_steps=30_000,
+        cpu_tasks=("foraging-6", "foraging-9", "foraging-12"),
         proposed="rps",
         measure="update_time",
         eval_points=2,
@@ -185,7 +221,8 @@ PRESETS = {
         "Fig. 13",
         tuple(f"foraging-{n}" for n in (6, 8, 10, 12)),
         variants(*FORAGE_ALGOS),
-        cpu_steps=130_000,
+        cpu_steps=30_000,
+        cpu_tasks=("foraging-6", "foraging-12"),
         proposed="rps",
         # The paper's rounds are 100 steps (section 4.2.3); the task's default is 200.
         task_overrides=("episode_length=100",),
@@ -200,7 +237,7 @@ PRESETS = {
             Variant("rps-no-intrinsic", "rps", (("alpha", 0.0),)),
             Variant("rps-no-l1", "rps", (("l1_coef", 0.0),)),
         ),
-        cpu_steps=240_000,
+        cpu_steps=90_000,
         proposed="rps",
     ),
     "ablate-hmaac": Preset(
@@ -213,11 +250,11 @@ PRESETS = {
             # The low level alone on the env's reward (hmaac.Config.flat).
             Variant("hmaac-flat", "hmaac", (("flat", True),)),
         ),
-        cpu_steps=440_000,
+        cpu_steps=70_000,
         proposed="hmaac",
     ),
     # A minutes-long grid for tests and for checking an install: a 2-robot
-    # scene, the paper's method, a baseline, and hitmac (missing until written).
+    # scene, the paper's method and a baseline.
     "smoke": Preset(
         "none (a check of the machinery)",
         ("navigation-2",),

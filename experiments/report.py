@@ -129,7 +129,13 @@ def _table(preset_name, preset, outcomes, tasks, labels, scores, refs, steps, se
         f"({len(seeds)} per run, vmapped in one train.py run).",
         f"Task versions: {', '.join(tasks)}"
         + (f"; task overrides: {' '.join(preset.task_overrides)}" if preset.task_overrides else "")
-        + ".",
+        + "."
+        + (
+            f" The CPU version runs {len(preset.tasks_for(False))} of the figure's {len(preset.tasks)} tasks "
+            f"({', '.join(preset.tasks)}; `--full` runs all)."
+            if not full and preset.tasks_for(False) != preset.tasks
+            else ""
+        ),
         f"Intervals: 95% stratified bootstrap over seeds (rliable, {stats.REPS:,} resamples). "
         f"Written {time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())}.",
         "",

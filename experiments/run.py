@@ -50,7 +50,8 @@ def main(argv=None) -> list[launch.Outcome]:
         for name, pr in PRESETS.items():
             est = estimate_minutes(pr, runnable=tuple(algorithms.ALGORITHMS))
             print(
-                f"{name:14s} {pr.figure:10s} {len(pr.tasks)} task(s) x {len(pr.variants)} variant(s), "
+                f"{name:14s} {pr.figure:10s} {len(pr.tasks_for(False))} task(s) (CPU; {len(pr.tasks)} with --full) "
+                f"x {len(pr.variants)} variant(s), "
                 f"{pr.cpu_steps:,} steps (CPU, about {est:.0f} min with today's algorithms), "
                 f"{pr.full_steps:,} (--full), seeds {list(pr.seeds)}"
             )
@@ -70,6 +71,7 @@ def main(argv=None) -> list[launch.Outcome]:
         num_cpus=args.cpus_per_run,
         num_gpus=args.gpus_per_run,
         progress=args.launcher == "local",
+        tasks=preset.tasks_for(args.full),
     )
     print(f"{args.preset} ({preset.figure}): {len(specs)} runs, {steps:,} env steps per seed, seeds {list(seeds)}")
     outcomes = launch.run_grid(specs, results_dir, args.launcher, args.address, args.ray_cpus)

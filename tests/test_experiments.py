@@ -29,10 +29,17 @@ def test_presets_budgets_and_seeds():
         assert len(p.seeds) >= 5, name
         assert p.full_steps == 5_000_000, name
         # Sized for about 90 minutes on the CPU machine with every variant written; the
-        # update-time preset trains only to fill buffers and pass R-PS's pre-training.
-        low = 20 if p.measure == "update_time" else 70
-        assert low <= presets.estimate_minutes(p) <= 92, (name, presets.estimate_minutes(p))
+        # update-time preset's budget is what its measure needs (R-PS past its pre-training).
+        minutes = presets.estimate_minutes(p)
+        if p.measure == "update_time":
+            import algorithms.rps as rps
+
+            assert p.cpu_steps >= rps.Config().pretrain_steps + 10_000, name
+            assert minutes <= 110, (name, minutes)
+        else:
+            assert 70 <= minutes <= 92, (name, minutes)
         assert p.proposed in [v.label for v in p.variants], name
+        assert set(p.tasks_for(full=False)) <= set(p.tasks_for(full=True)) == set(p.tasks), name
         for t in p.tasks:
             registry.resolve(t)
     assert PRESETS["forage-curves"].task_overrides == ("episode_length=100",)
