@@ -91,11 +91,15 @@ def measure(algo: str, a: Args) -> dict:
     runner = jax.jit(jax.vmap(learner.init))(init_keys)
     jax.block_until_ready(run(runner, per))  # compile, untimed, on a copy
     trained, steps, curve, reached = 0.0, 0, [], None
+    spi = learner.steps_per_iteration
     while steps < a.budget:
+        n = min(per, -(-(a.budget - steps) // spi))  # the last chunk stops at the budget
+        if n != per:
+            jax.block_until_ready(run(runner, n))  # compiles the shorter chunk, untimed, on a copy
         t0 = time.perf_counter()
-        runner, _ = jax.block_until_ready(run(runner, per))
+        runner, _ = jax.block_until_ready(run(runner, n))
         trained += time.perf_counter() - t0
-        steps += per * learner.steps_per_iteration
+        steps += n * spi
         s = np.asarray(score(learner.policy_params(runner), eval_keys)["normalised_score"])
         curve.append((steps, trained, float(s.mean()), float(s.min())))
         print(f"  {algo}: {steps:,} env steps, {trained:.0f} s, score {s.mean():.2f} (worst {s.min():.2f})", flush=True)
