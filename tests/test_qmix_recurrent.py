@@ -187,7 +187,9 @@ def test_recurrent_qmix_learns_navigation_2(tmp_path):
     per gradient step, the feed-forward learner's 16 gradient steps per 64
     env steps), each seed's greedy policy scored on 64 fresh episodes
     against random (0) and the scripted controller (1). Pass: mean
-    normalised score >= 0.4. Not measured yet: this test has not been run."""
+    normalised score >= 0.4. Measured 2026-12-14 (606 s of train.py, load
+    2 to 4): 0.489, 0.521, 0.520, 0.519, 0.512, mean 0.512; the
+    feed-forward learner's test gets 0.544. Not yet checked on a second seed set."""
     out = learning.train_and_score(
         "qmix", qmix.Config(recurrent=True), "navigation-2", 200_000, (0, 1, 2, 3, 4), tmp_path
     )
