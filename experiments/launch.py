@@ -225,7 +225,10 @@ def execute(spec: RunSpec) -> Outcome:
         update_rows = []
         if spec.measure == "update_time":
             times = update_time.per_seed(spec.variant.algo, result.learner, result.runner, spec.seeds)
-            update_rows = [{**_keys(spec), "seed": s, UPDATE_COLUMN: t} for s, t in zip(spec.seeds, times)]
+            load = os.getloadavg()[0]  # wall-clock timings move with the machine's load: keep it beside them
+            update_rows = [
+                {**_keys(spec), "seed": s, UPDATE_COLUMN: t, "load_1min": load} for s, t in zip(spec.seeds, times)
+            ]
         return outcome(DONE, rows, update_rows)
     except Exception as e:
         return outcome(f"failed: {type(e).__name__}: {e}", error=traceback.format_exc())

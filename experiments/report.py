@@ -4,7 +4,8 @@
   task id, variant label, its algorithm, seed, env step, greedy return, the
   preset's measure, episode length, agents, the task metrics);
 - `update_time.csv` (Fig. 12 only): per run and seed, seconds of policy
-  updates per 1000 env steps;
+  updates per 1000 env steps, and the machine's 1-minute load when they
+  were timed (`load_1min`);
 - `<preset>.png`: the figure (`experiments/plot.py`);
 - `table.md`: final performance per task and variant (mean and IQM with
   95% stratified-bootstrap intervals over seeds, rliable), the
@@ -123,8 +124,12 @@ def _table(preset_name, preset, outcomes, tasks, labels, scores, refs, steps, se
     out = [
         f"## {preset_name} ({preset.figure})",
         "",
-        f"Reports: {WHAT[preset.measure]}, at each run's final evaluation ({preset.eval_episodes} greedy episodes "
-        f"per seed, averaged per seed).",
+        f"Reports: {WHAT[preset.measure]}, "
+        + (
+            "measured on each run's final learner state (its filled replay buffer), after training."
+            if preset.measure == "update_time"
+            else f"at each run's final evaluation ({preset.eval_episodes} greedy episodes per seed, averaged per seed)."
+        ),
         f"Budget: {steps:,} env steps per seed ({budget}). Seeds: {' '.join(map(str, seeds))} "
         f"({len(seeds)} per run, vmapped in one train.py run).",
         f"Task versions: {', '.join(tasks)}"
