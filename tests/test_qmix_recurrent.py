@@ -181,16 +181,15 @@ def test_rps_rejects_recurrent_and_defaults_stay_feed_forward(env):
 
 
 @pytest.mark.slow
-def test_recurrent_qmix_learns_navigation_2(tmp_path):
-    """Seeds 0-4 (fixed before the first run) vmapped, 200k env steps each,
+@learning.BOTH_SEED_SETS
+def test_recurrent_qmix_learns_navigation_2(tmp_path, seeds):
+    """Each seed set (tests/learning.py) vmapped, 200k env steps per seed,
     the default Config with recurrent=True (GRU 64, chunks of 8, 16 chunks
     per gradient step, the feed-forward learner's 16 gradient steps per 64
     env steps), each seed's greedy policy scored on 64 fresh episodes
     against random (0) and the scripted controller (1). Pass: mean
-    normalised score >= 0.4. Measured 2026-12-14 (606 s of train.py, load
-    2 to 4): 0.489, 0.521, 0.520, 0.519, 0.512, mean 0.512; the
-    feed-forward learner's test gets 0.544. Not yet checked on a second seed set."""
-    out = learning.train_and_score(
-        "qmix", qmix.Config(recurrent=True), "navigation-2", 200_000, (0, 1, 2, 3, 4), tmp_path
-    )
+    normalised score >= 0.4. Measured 2026-12-14 (560-606 s of train.py per
+    set, load 1 to 4): seeds 0-4 mean 0.512 (worst 0.489), the second set
+    0.543 (worst 0.485); the feed-forward learner's test gets 0.544."""
+    out = learning.train_and_score("qmix", qmix.Config(recurrent=True), "navigation-2", 200_000, seeds, tmp_path)
     assert out["normalised_score"].mean() >= 0.4, out
