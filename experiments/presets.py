@@ -12,10 +12,10 @@ env steps (seed section 4.1.2), for an accelerator or a cluster (`--full`).
 Both use 5 seeds. Where the paper's whole range of agent counts does not fit
 90 minutes at any budget worth running (the foraging figures, whose MAAC
 trains at under 100 env steps/s here), the CPU version runs a subset of the
-tasks spread over the range (`cpu_tasks`); `--full` runs all of them. At
-these CPU budgets most learners are still near random on most tasks: the
-CPU versions check the machinery and show the start of each curve; the
-paper's claims need `--full`.
+tasks spread over the range (`cpu_tasks`); `--full` runs all of them. The
+CPU budgets are small (20k-30k env steps per seed on foraging): what the
+learners reach at them is mostly unmeasured (experiments/RESULTS.md), and
+the paper's claims need `--full`.
 
 What a preset reports (`measure`):
 - "return": the greedy-evaluation return summed over agents and over the
@@ -111,10 +111,9 @@ FORAGE_ALGOS = ("rps", "maac")
 # (benchmarks/RESULTS.md, "Training speed, 5 seeds"); MAAC's from forage-time's
 # own foraging-6 and foraging-9 runs (1,111 s and 1,770 s for 30k env steps x 5
 # seeds: 88 and 81 env steps/s at 10 agents; train_speed gave 68 at load 4).
-# The learners differ up
-# to 15-fold (HMaAC's 40 gradient steps per iteration, MAAC's batch of 1024
-# through an attention critic), so one rate per family misjudged presets by
-# hours. Other agent counts scale as 1/N (the env's and the per-agent
+# The learners differ up to 16-fold (HMaAC's 40 gradient steps per
+# iteration, MAAC's batch of 1024 through an attention critic), so one rate
+# per family misjudged presets by hours. Other agent counts scale as 1/N (the env's and the per-agent
 # networks' cost is per robot). The machine was shared while they were
 # measured (load 2-4): these are rates at moderate load.
 CPU_RATE: dict[str, tuple[int, dict[str, float]]] = {
@@ -157,9 +156,9 @@ def steps_for_minutes(preset: Preset, minutes: float = 90.0) -> int:
 
 def estimate_minutes(preset: Preset, steps: int | None = None, runnable: tuple[str, ...] | None = None) -> float:
     """Wall minutes of `preset`'s CPU version (its `cpu_tasks`) on the CPU
-    machine at `steps` per seed (default `cpu_steps`), counting only variants whose algorithm is in `runnable`
-    (default: every variant; pass algorithms.ALGORITHMS to leave out missing
-    ones). Per run: `COMPILE_S` + training env steps of all seeds / the
+    machine at `steps` per seed (default `cpu_steps`), counting only variants
+    whose algorithm is in `runnable` (default: every variant; pass
+    algorithms.ALGORITHMS to leave out missing ones). Per run: `COMPILE_S` + training env steps of all seeds / the
     algorithm's `CPU_RATE` on the task's family + evaluation env steps of all
     seeds / the family's `EVAL_RATE`, both rates scaled by agent count.
     Raises ValueError for a variant whose algorithm has no measured rate."""
@@ -197,6 +196,8 @@ PRESETS = {
         "Fig. 11",
         tuple(f"foraging-{n}" for n in range(7, 16)),
         variants(*FORAGE_ALGOS),
+        # R-PS's pre-training ends at 20k env steps, so its roles do not act
+        # within the CPU budget: only --full compares R-PS as the paper defines it.
         cpu_steps=20_000,
         cpu_tasks=("foraging-7", "foraging-11", "foraging-15"),
         proposed="rps",
