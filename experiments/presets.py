@@ -125,9 +125,10 @@ CPU_RATE: dict[str, tuple[int, dict[str, float]]] = {
     "foraging": (10, {"rps": 337.0, "maac": 84.0, "qmix": 843.0}),
 }
 """family -> (reference agent count, algo -> training env steps/s summed over 5 seeds)."""
-EVAL_RATE: dict[str, float] = {"navigation": 3900.0, "coverage": 12700.0, "foraging": 1326.0}
+EVAL_RATE: dict[str, float] = {"navigation": 3724.0, "coverage": 12260.0, "foraging": 1326.0}
 """family -> bare env steps/s at the reference agent count and a 5-seed batch (the
-lowest of the rows above): greedy evaluation episodes are counted at this rate."""
+lowest of the family's bare-env rates in the same benchmark table): greedy
+evaluation episodes are counted at this rate."""
 COMPILE_S = 60.0
 """Per run: env and learner construction, compilation of the chunk and of the
 evaluation: 10-30 s each on a quiet machine (benchmarks/RESULTS.md), 5x
