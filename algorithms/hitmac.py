@@ -42,10 +42,12 @@ amsgrad.
 Departures from the reference, each because its A3C-style asynchronous,
 two-stage training does not fit one pure, jittable `iterate`:
 
-- Synchronous A2C, not A3C: `num_envs` envs step in lockstep and one
-  gradient step is taken per level on their joint rollout (the reference's
-  6 workers each push their own gradient into shared weights); losses are
-  means over the batch, not sums over the rollout.
+- Synchronous A2C, not A3C: `num_envs` envs step in lockstep (the
+  reference's 6 workers each push their own gradient into shared weights).
+  The executors take one gradient step per env's rollout, one env after
+  another (`executor_batch_envs`), the reference's update ratio; the
+  coordinator one step on the joint rollout of all envs. Losses are means
+  over the batch, not sums over the rollout.
 - Both levels train at once, from the start, the executors on the
   assignments the coordinator is sampling; the reference trains the
   executors first (on their own env, goals = the targets in range, redrawn
@@ -115,6 +117,13 @@ class Config:
     """Adam with amsgrad (the reference's --amsgrad True)."""
     hidden: int = 128
     """Width of the encoders and attention layers (the reference's --lstm-out 128)."""
+    executor_batch_envs: int = 1
+    """Envs whose rollouts make one executor gradient step: the executors take
+    num_envs / executor_batch_envs steps per iteration, on one env group after
+    another. 1 (six 20-step rollouts, six steps) is the reference's update ratio,
+    each of its A3C workers pushing one executor gradient per 20 env steps;
+    num_envs (one step on the whole batch) was the first version's, which scored
+    lower on coverage-2x5 (experiments/LEARNING.md)."""
 
 
 # -- the pieces, as pure functions (tested on hand-worked values) -----------
@@ -470,9 +479,21 @@ class HiTMAC:
         coordinator, opt_c, c_loss, c_pol, c_val = self._update(
             self._coordinator_loss, params.coordinator, runner.opt.coordinator, coord, c_adv, c_ret
         )
-        executor, opt_e, e_loss, e_pol, e_val = self._update(
-            self._executor_loss, params.executor, runner.opt.executor, steps, e_adv, e_ret
+        # The executors' batch in env groups [G, T, E / G, ...], one gradient step each.
+        num_groups = cfg.num_envs // cfg.executor_batch_envs
+        groups = lambda x: jnp.swapaxes(x.reshape((x.shape[0], num_groups, -1) + x.shape[2:]), 0, 1)
+
+        def executor_step(carry, group):
+            p, o = carry
+            p, o, loss, pol, val = self._update(self._executor_loss, p, o, *group)
+            return (p, o), (loss, pol, val)
+
+        (executor, opt_e), (e_loss, e_pol, e_val) = jax.lax.scan(
+            executor_step,
+            (params.executor, runner.opt.executor),
+            jax.tree.map(groups, (steps, e_adv, e_ret)),
         )
+        e_loss, e_pol, e_val = e_loss.mean(), e_pol.mean(), e_val.mean()
         metrics = {
             "train/episode_return": env_state.info["returned_episode_return"].mean(),
             "train/team_reward": coord.reward.mean(),
@@ -503,8 +524,12 @@ def make_learner(config: Config, env) -> HiTMAC:
     the targets; `subtask_obs`, `intrinsic_reward`, and `global_state`),
     discrete actions, and episodes a whole number of `period`s long."""
     c = config
-    for name in ("num_envs", "decisions_per_iteration", "period", "hidden"):
+    for name in ("num_envs", "decisions_per_iteration", "period", "hidden", "executor_batch_envs"):
         _check(getattr(c, name) >= 1, f"{name} must be >= 1, got {getattr(c, name)}")
+    _check(
+        c.num_envs % c.executor_batch_envs == 0,
+        f"executor_batch_envs ({c.executor_batch_envs}) must divide num_envs ({c.num_envs})",
+    )
     for name in ("lr", "max_grad_norm"):
         _check(getattr(c, name) > 0, f"{name} must be > 0, got {getattr(c, name)}")
     for name in ("entropy_coef", "value_coef"):

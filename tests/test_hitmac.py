@@ -10,6 +10,7 @@ import os
 import jax
 import jax.numpy as jnp
 import numpy as np
+import optax
 import pytest
 
 import eval as eval_script
@@ -191,7 +192,13 @@ class _NoSubtasks:
 
 @pytest.mark.parametrize(
     "overrides, field",
-    [({"num_envs": 0}, "num_envs"), ({"period": 0}, "period"), ({"gamma": 1.5}, "gamma"), ({"lr": 0.0}, "lr")],
+    [
+        ({"num_envs": 0}, "num_envs"),
+        ({"period": 0}, "period"),
+        ({"gamma": 1.5}, "gamma"),
+        ({"lr": 0.0}, "lr"),
+        ({"executor_batch_envs": 3}, "executor_batch_envs .3. must divide num_envs .2."),
+    ],
 )
 def test_make_learner_rejects_bad_config(env, overrides, field):
     with pytest.raises(ValueError, match=field):
@@ -224,6 +231,17 @@ def test_smoke_losses_finite_and_params_change(learner):
         moved = max(float(jnp.abs(a - b).max()) for a, b in zip(jax.tree.leaves(after), jax.tree.leaves(before)))
         assert moved > 0, name
     assert 0.0 <= float(metrics["train/targets_per_sensor"]) <= 1.0  # coverage-2x1: one target
+
+
+@pytest.mark.parametrize("batch_envs, steps", [(1, 2), (2, 1)])
+def test_executor_takes_one_step_per_env_group(env, batch_envs, steps):
+    # TINY's 2 envs: one executor gradient step per env's rollout (the reference's
+    # ratio), or one on both; the coordinator takes one step per iteration either way.
+    learner = hitmac.make_learner(dataclasses.replace(TINY, executor_batch_envs=batch_envs), env)
+    runner, metrics = jax.jit(learner.iterate)(jax.jit(learner.init)(jax.random.key(0)))
+    assert int(optax.tree_utils.tree_get(runner.opt.executor, "count")) == steps
+    assert int(optax.tree_utils.tree_get(runner.opt.coordinator, "count")) == 1
+    assert np.isfinite(metrics["train/executor_loss"])
 
 
 def tiny_train(runs_dir, name, **kw) -> train.TrainConfig:
@@ -272,14 +290,16 @@ def test_trains_resumes_exactly_and_evaluates(whole, tmp_path, monkeypatch):
 @pytest.mark.xfail(
     strict=True,
     raises=AssertionError,
-    reason="measured mean 0.126 (0.025, -0.061, 0.013, 0.110, 0.543) at 180k env steps: below 0.3",
+    reason="measured mean 0.218 (0.585, -0.070, 0.184, 0.340, 0.050) at 180k env steps: below 0.3",
 )
 def test_learns_coverage_2x5():
     """Budget: 1500 iterations x 6 envs x 20 steps = 180k env steps per seed, five seeds
     vmapped in one run. Margin: the greedy hierarchy's mean normalised score over the seeds
     (0 = uniform random, 1 = the scripted controller, on the same 16 episodes) is at least
-    0.3. Seeds 0-4, fixed before the first run. Its one run (2026-12-14, load 6-11) gave
-    0.126: an expected failure until HiT-MAC learns here; an unexpected pass fails the run."""
+    0.3. Seeds 0-4, fixed before the first run. Its first run (2026-12-14, load 6-11) gave
+    0.126; with the executors at the reference's update ratio (one step per env's rollout)
+    0.218 (experiments/LEARNING.md): an expected failure until HiT-MAC learns here; an
+    unexpected pass fails the run."""
     env = registry.make("coverage-2x5", backend="native")
     cfg = hitmac.Config(lr=1e-3, hidden=64)
     learner = hitmac.make_learner(cfg, env)
