@@ -1,7 +1,10 @@
-"""Shared pieces of the learners' train.py tests: exact runner equality and
-a run killed while it writes its second checkpoint."""
+"""Shared pieces of the learners' train.py tests: a tiny run's config, exact
+runner equality, equal logs, and a run killed while it writes its second
+checkpoint."""
 
 from __future__ import annotations
+
+import os
 
 import jax
 import jax.numpy as jnp
@@ -10,6 +13,38 @@ import pytest
 
 import train
 from algorithms import common
+
+
+def tiny_config(runs_dir, name: str, algo: str, **kw) -> train.TrainConfig:
+    """train.py for 40 env steps of `algo` on navigation-2 (native backend, seed 3)
+    in two chunks of 20, each evaluated on 2 episodes, logged and checkpointed;
+    `kw` overrides any field."""
+    base = dict(
+        task="navigation-2",
+        algo=algo,
+        seed=3,
+        total_steps=40,
+        backend="native",
+        eval_every=20,
+        eval_episodes=2,
+        checkpoint_every=20,
+        log_every=20,
+        runs_dir=str(runs_dir),
+        run_name=name,
+        progress=False,
+    )
+    base.update(kw)
+    return train.TrainConfig(**base)
+
+
+def same_logs(run_dir: str, other_dir: str) -> bool:
+    """The two runs wrote identical train.csv and eval.csv."""
+
+    def read(d, name):
+        with open(os.path.join(d, name)) as f:
+            return f.read()
+
+    return all(read(run_dir, n) == read(other_dir, n) for n in ("train.csv", "eval.csv"))
 
 
 def leaves_equal(a, b) -> bool:

@@ -5,7 +5,6 @@ train.py / --resume / eval.py, and (slow) a five-seed learning run on
 coverage-2x5 scored against random and scripted policies."""
 
 import dataclasses
-import os
 
 import jax
 import jax.numpy as jnp
@@ -246,23 +245,7 @@ def test_executor_takes_one_step_per_env_group(env, batch_envs, steps):
 
 def tiny_train(runs_dir, name, **kw) -> train.TrainConfig:
     """Two chunks of one iteration (20 env steps each), evaluated and checkpointed after each."""
-    base = dict(
-        task="coverage-2x1",
-        algo="hitmac",
-        seed=3,
-        total_steps=40,
-        backend="native",
-        eval_every=20,
-        eval_episodes=2,
-        checkpoint_every=20,
-        log_every=20,
-        runs_dir=str(runs_dir),
-        run_name=name,
-        progress=False,
-        task_overrides=("episode_length=20",),
-    )
-    base.update(kw)
-    return train.TrainConfig(**base)
+    return runs.tiny_config(runs_dir, name, "hitmac", task="coverage-2x1", task_overrides=("episode_length=20",), **kw)
 
 
 @pytest.fixture(scope="module")
@@ -279,9 +262,7 @@ def test_trains_resumes_exactly_and_evaluates(whole, tmp_path, monkeypatch):
     resumed = train.main(train.TrainConfig(resume=run_dir, progress=False))
     assert resumed.iteration == 2
     assert runs.leaves_equal(resumed.runner, whole.runner)  # params, optimiser states, env states, key
-    for name in ("train.csv", "eval.csv"):
-        with open(os.path.join(run_dir, name)) as a, open(os.path.join(whole.run_dir, name)) as b:
-            assert a.read() == b.read()
+    assert runs.same_logs(run_dir, whole.run_dir)
     out = eval_script.main(eval_script.EvalConfig(checkpoint=whole.run_dir, episodes=2))
     assert out["return"].shape == (1, 2) and np.all(np.isfinite(out["return"]))
 

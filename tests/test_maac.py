@@ -222,22 +222,7 @@ def test_needs_two_agents():
 def tiny_cfg(runs_dir, name, **kw) -> train.TrainConfig:
     """Two chunks of 10 iterations (2 envs: 20 env steps each), evaluated and
     checkpointed after each; updates from 8 env steps on."""
-    base = dict(
-        task="navigation-2",
-        algo="maac",
-        seed=3,
-        total_steps=40,
-        backend="native",
-        eval_every=20,
-        eval_episodes=2,
-        checkpoint_every=20,
-        log_every=20,
-        runs_dir=str(runs_dir),
-        run_name=name,
-        progress=False,
-    )
-    base.update(kw)
-    return train.TrainConfig(**base)
+    return runs.tiny_config(runs_dir, name, "maac", **kw)
 
 
 @pytest.fixture(scope="module")
@@ -269,9 +254,7 @@ def test_resume_after_a_kill_gives_the_same_run(uninterrupted, tmp_path, monkeyp
     resumed = train.main(train.TrainConfig(resume=run_dir, progress=False))
     assert resumed.iteration == uninterrupted.iteration == 20
     assert runs.leaves_equal(resumed.runner, uninterrupted.runner)  # params, targets, optimisers, buffer, envs, keys
-    for name in ("train.csv", "eval.csv"):
-        with open(os.path.join(run_dir, name)) as a, open(os.path.join(uninterrupted.run_dir, name)) as b:
-            assert a.read() == b.read()
+    assert runs.same_logs(run_dir, uninterrupted.run_dir)
 
 
 def test_eval_script(uninterrupted, capsys):

@@ -6,7 +6,6 @@ navigation-2 over five seeds."""
 from __future__ import annotations
 
 import dataclasses
-import os
 import time
 
 import jax
@@ -254,22 +253,7 @@ TINY = mappo.Config(num_envs=2, rollout_len=10, epochs=2, hidden=(8,))
 
 def tiny_cfg(runs_dir, name, **kw) -> train.TrainConfig:
     """Two chunks of one iteration (2 envs x 10 steps), each evaluated and checkpointed."""
-    base = dict(
-        task="navigation-2",
-        algo="mappo",
-        seed=3,
-        total_steps=40,
-        backend="native",
-        eval_every=20,
-        eval_episodes=2,
-        checkpoint_every=20,
-        log_every=20,
-        runs_dir=str(runs_dir),
-        run_name=name,
-        progress=False,
-    )
-    base.update(kw)
-    return train.TrainConfig(**base)
+    return runs.tiny_config(runs_dir, name, "mappo", **kw)
 
 
 @pytest.fixture(scope="module")
@@ -294,9 +278,7 @@ def test_resume_after_a_kill_gives_the_same_run(uninterrupted, tmp_path, monkeyp
     resumed = train.main(train.TrainConfig(resume=run_dir, progress=False))
     assert resumed.iteration == uninterrupted.iteration == 2
     assert runs.leaves_equal(resumed.runner, uninterrupted.runner)  # params, Adam states, value statistics, envs, keys
-    for name in ("train.csv", "eval.csv"):
-        with open(os.path.join(run_dir, name)) as a, open(os.path.join(uninterrupted.run_dir, name)) as b:
-            assert a.read() == b.read()
+    assert runs.same_logs(run_dir, uninterrupted.run_dir)
 
 
 def test_eval_script(uninterrupted, capsys):

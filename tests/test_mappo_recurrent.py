@@ -204,20 +204,7 @@ TINY = mappo.Config(num_envs=2, rollout_len=10, epochs=2, hidden=(8,), recurrent
 def tiny_cfg(runs_dir, name) -> train.TrainConfig:
     """Two chunks of one iteration (2 envs x 10 steps, 4 chunks of the default 10 steps),
     each evaluated and checkpointed."""
-    return train.TrainConfig(
-        task="navigation-2",
-        algo="mappo",
-        seed=3,
-        total_steps=40,
-        backend="native",
-        eval_every=20,
-        eval_episodes=2,
-        checkpoint_every=20,
-        log_every=20,
-        runs_dir=str(runs_dir),
-        run_name=name,
-        progress=False,
-    )
+    return runs.tiny_config(runs_dir, name, "mappo")
 
 
 @pytest.mark.slow  # the feed-forward resume is in the default suite (tests/test_mappo.py)
