@@ -188,7 +188,8 @@ def _setup(spec: RunSpec) -> train.Setup:
     if os.path.isfile(os.path.join(spec.run_dir, "config.json")):
         saved, saved_algo = train.load_config(spec.run_dir)
         want_cfg, _, want_algo, _, _ = train.build(cfg, algo_cfg)  # resolved as config.json holds them
-        same = dataclasses.replace(saved, progress=cfg.progress, total_steps=cfg.total_steps)  # a budget may grow
+        # A budget may grow; a run resumed before holds its own directory in `resume`.
+        same = dataclasses.replace(saved, progress=cfg.progress, total_steps=cfg.total_steps, resume=cfg.resume)
         if same != want_cfg or saved_algo != want_algo:
             raise ValueError(f"{spec.run_dir} holds a run of another config; move it away to run this one")
         if _has_checkpoint(spec.run_dir):

@@ -197,10 +197,12 @@ def _tiny(tmp_path, steps: int) -> launch.RunSpec:
 
 
 def test_a_killed_grid_resumes_its_run_past_a_damaged_checkpoint(tmp_path, capsys):
-    # A run stopped at 1920 of its 2560 steps (its checkpoints at 640, 1280, 1920), the newest one damaged.
+    # A run killed at 1280 of its 2560 steps, resumed and killed again at 1920 (its checkpoints
+    # at 640, 1280, 1920), the newest one damaged.
     spec = _tiny(tmp_path, 2560)
-    part = dataclasses.replace(launch._train_config(spec), total_steps=1920)
+    part = dataclasses.replace(launch._train_config(spec), total_steps=1280)
     train.main(part, train.algorithms.get("iql").Config())
+    train.main(train.TrainConfig(resume=spec.run_dir, total_steps=1920, progress=False))
     ck = os.path.join(spec.run_dir, "checkpoints")
     newest = max(int(n) for n in os.listdir(ck) if n.isdigit())
     _corrupt(ck, newest)
