@@ -14,7 +14,18 @@ sees the same machine load), the CPU time of one batched agent step of:
 - `step, mjx.ray`: the env step with occlusion cast by `mjx.ray`, as
   before `rays.first_hit` replaced it;
 - `step`: the env step as it is;
-- `step, no action check`: the same with `check_actions=False`.
+- `step, no action check`: the same with `check_actions=False`;
+- `step, targets still`: the env step with the targets' motion left out
+  (what the goal-navigation model and its random draws cost);
+- `step, no occlusion`: the env step with nothing occluded (what the
+  occlusion rays cost);
+- `host step, no JAX`: the backend's host function (`_host_step`, the
+  numpy side of the callback) called directly on numpy arrays, one call per
+  agent step: against `physics`, the cost of the `jax.pure_callback` round
+  trip itself.
+
+The last three are not tasks anyone should run: they take a piece out to
+say what it costs.
 
 The ratio column is raw / variant in CPU time (benchmarks/throughput.py's
 native/raw). Occlusion flags of the two ray methods are compared on the
@@ -90,20 +101,51 @@ def _physics_only(env, batch: int, steps: int):
     return jax.jit(run)
 
 
+def _targets_still(env: coverage.Coverage) -> coverage.Coverage:
+    env._move_targets = lambda task, key: task
+    return env
+
+
+def _no_occlusion(env: coverage.Coverage) -> coverage.Coverage:
+    env._occluded = lambda targets: jnp.zeros((env.num_agents, targets.shape[0]), bool)
+    return env
+
+
+def _host_only(env, states, steps: int):
+    """A function stepping the backend's host function `steps` times on numpy
+    arrays, as the callback would with zero controls."""
+    backend = env.backend
+    packed = np.asarray(jax.vmap(backend._pack)(states.physics))
+    ctrl = np.zeros((packed.shape[0], env.mj_model.nu), np.float32)
+
+    def run():
+        s = packed
+        for _ in range(steps):
+            s = backend._host_step(s, ctrl)[:, : backend._nstate]
+        return s
+
+    run()
+    return run
+
+
 def measure(task: str, batch: int, a: Args) -> None:
     envs = {
         "physics": mt.make(task, backend="native"),
         "step, mjx.ray": _with_mjx_ray(mt.make(task, backend="native")),
         "step": mt.make(task, backend="native"),
         "step, no action check": mt.make(task, backend="native", check_actions=False),
+        "step, targets still": _targets_still(mt.make(task, backend="native")),
+        "step, no occlusion": _no_occlusion(mt.make(task, backend="native")),
     }
     states = tp._initial_states(task, batch, 0)
     runs = {k: (_physics_only if k == "physics" else tp._scan_steps)(e, batch, a.steps) for k, e in envs.items()}
     raw = tp._raw_limit(envs["step"], states, a.steps, 0)
+    host = _host_only(envs["physics"], states, a.steps)
     final = {k: jax.block_until_ready(f(states, jax.random.key(1))) for k, f in runs.items()}
-    best = {k: tp.Best() for k in ["raw", *runs]}
+    best = {k: tp.Best() for k in ["raw", "host step, no JAX", *runs]}
     for r in range(a.repeats):
         best["raw"].add(tp.timed(raw))
+        best["host step, no JAX"].add(tp.timed(host))
         for k, f in runs.items():
             best[k].add(tp.timed(f, states, jax.random.key(2 + r)))
     same = np.array_equal(np.asarray(final["step, mjx.ray"].obs), np.asarray(final["step"].obs))
