@@ -21,8 +21,8 @@ sees the same machine load), the CPU time of one batched agent step of:
   occlusion rays cost);
 - `host step, no JAX`: the backend's host function (`_host_step`, the
   numpy side of the callback) called directly on numpy arrays, one call per
-  agent step: against `physics`, the cost of the `jax.pure_callback` round
-  trip itself.
+  agent step, with the controls held at zero: against `physics` (random
+  pan actions through the callback), what the JAX side adds.
 
 The last three are not tasks anyone should run: they take a piece out to
 say what it costs.
