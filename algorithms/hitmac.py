@@ -39,8 +39,8 @@ assignment, value loss 0.5 (R - V)^2 weighted by 0.5 (`player_util.optimize`:
 `policy_loss + 0.5 * value_loss`), the gradient norm clipped at 50, Adam with
 amsgrad.
 
-Departures from the reference, each because its A3C-style asynchronous,
-two-stage training does not fit one pure, jittable `iterate`:
+Departures from the reference, most because its asynchronous, multi-process
+training does not fit one pure, jittable `iterate`:
 
 - Synchronous A2C, not A3C: `num_envs` envs step in lockstep (the
   reference's 6 workers each push their own gradient into shared weights).
@@ -48,10 +48,16 @@ two-stage training does not fit one pure, jittable `iterate`:
   another (`executor_batch_envs`), the reference's update ratio; the
   coordinator one step on the joint rollout of all envs. Losses are means
   over the batch, not sums over the rollout.
-- Both levels train at once, from the start, the executors on the
-  assignments the coordinator is sampling; the reference trains the
-  executors first (on their own env, goals = the targets in range, redrawn
-  every 10 steps) and then the coordinator with the executors frozen.
+- Both levels train at once by default, from the start, the executors on
+  the assignments the coordinator samples. The reference trains them in two
+  stages: the executors first, on their own env (`Pose-v0`) with its
+  executor-training goals (every target at an episode's start, then, every
+  10 steps, the targets within range), then the coordinator on the frozen
+  executors (`Pose-v1`). `executor_pretrain_steps` > 0 runs those two
+  stages in one run, switched by env steps (the goals from
+  `env.subtask_in_range`, every target where the env has none). It is not
+  the default: the reference gives no stage lengths, and on coverage-2x5
+  the two stages scored no better than one (experiments/LEARNING.md).
 - The discount is per env step (gamma, from the seed paper); a k-step
   decision is discounted by gamma**k, where the reference's coordinator
   discounts 0.9 per decision.
@@ -124,6 +130,17 @@ class Config:
     each of its A3C workers pushing one executor gradient per 20 env steps;
     num_envs (one step on the whole batch) was the first version's, which scored
     lower on coverage-2x5 (experiments/LEARNING.md)."""
+    executor_pretrain_steps: int = 0
+    """Env steps (all envs together, as a run's budget counts them) of stage 1,
+    the executors alone on the reference's executor-training goals; stage 2,
+    the coordinator alone on the frozen executors, follows. 0 (both levels
+    together from the start): 30k and 60k scored no better on coverage-2x5
+    (experiments/LEARNING.md), and the reference states no stage lengths."""
+    coordinator_pair_state: bool = False
+    """The coordinator's pair rows hold `env.subtask_state` (each pair's unmasked
+    features as the centralised state sees them, like the reference's true
+    bearing and distance) instead of the sensor's masked block, where the env
+    has it. Off: no better on coverage-2x5 (experiments/LEARNING.md)."""
 
 
 # -- the pieces, as pure functions (tested on hand-worked values) -----------
@@ -289,6 +306,7 @@ class Runner:
     params: Params
     opt: OptStates
     key: jax.Array
+    steps: jax.Array  # [] int32 env steps so far, all envs together (the stage clock)
 
 
 def _check(ok: bool, msg: str) -> None:
@@ -323,12 +341,22 @@ class HiTMAC:
         """[N M, G + N + M + K]: global state, ids of i and j, i's block of j."""
         g = self.env.global_state(env_state)
         g = jnp.broadcast_to(g, (self.n, self.m, g.shape[-1]))
-        return jnp.concatenate([g, self._ids(), self.target_obs(env_state)], -1).reshape(self.n * self.m, -1)
+        pair = self.target_obs(env_state)
+        if self.config.coordinator_pair_state and hasattr(self.env, "subtask_state"):
+            pair = self.env.subtask_state(env_state)
+        return jnp.concatenate([g, self._ids(), pair], -1).reshape(self.n * self.m, -1)
 
     def executor_rows(self, env_state, mask) -> jax.Array:
         """[N, M, K + N + M]: i's block of j and the ids, zero where j is not assigned to i."""
         rows = jnp.concatenate([self.target_obs(env_state), self._ids()], -1)
         return rows * mask[..., None]
+
+    def pretrain_goals(self, env_state) -> jax.Array:
+        """[N, M] bool: stage 1's assignment, the reference's executor-training goals:
+        every target at an episode's first step, else the targets in the sensor's range."""
+        if not hasattr(self.env, "subtask_in_range"):
+            return jnp.ones((self.n, self.m), bool)
+        return (env_state.step_count == 0) | self.env.subtask_in_range(env_state)
 
     def tracking_reward(self, prev, state, mask) -> jax.Array:
         """[N]: each sensor's intrinsic reward, averaged over its assigned targets."""
@@ -365,7 +393,7 @@ class HiTMAC:
         executor = self.executor.init(k_e, self.executor_rows(one, mask)[0], mask[0])
         params = Params(coordinator=coordinator, executor=executor)
         opt = OptStates(coordinator=self.tx.init(coordinator), executor=self.tx.init(executor))
-        return Runner(env_state=env_state, params=params, opt=opt, key=key)
+        return Runner(env_state=env_state, params=params, opt=opt, key=key, steps=jnp.zeros((), jnp.int32))
 
     # -- collection ------------------------------------------------------------------------
     def _env_step(self, params: Params, mask, carry, key):
@@ -391,13 +419,16 @@ class HiTMAC:
         )
         return next_state, (step, next_state.reward.mean(-1))
 
-    def _decision(self, params: Params, env_state, key):
-        """One coordinator decision in every env, then k env steps under it."""
+    def _decision(self, params: Params, env_state, key, pretraining):
+        """One coordinator decision in every env (stage 1's goals while `pretraining`),
+        then k env steps under it."""
         cfg = self.config
         k_a, k_steps = jax.random.split(key)
         rows = jax.vmap(self.coordinator_rows)(env_state)
         logits, value = jax.vmap(self.coordinator.apply, in_axes=(None, 0))(params.coordinator, rows)
         choice = jax.vmap(assign, in_axes=(0, 0, None))(logits, jax.random.split(k_a, cfg.num_envs), False)
+        goals = jax.vmap(self.pretrain_goals)(env_state).reshape(choice.shape)
+        choice = jnp.where(pretraining, goals, choice)
         mask = choice.reshape(cfg.num_envs, self.n, self.m)
         env_state, (steps, team) = jax.lax.scan(
             lambda c, k: self._env_step(params, mask, c, k), env_state, jax.random.split(k_steps, cfg.period)
@@ -449,8 +480,10 @@ class HiTMAC:
         cfg = self.config
         key, k_roll = jax.random.split(runner.key)
         params = runner.params
+        staged = cfg.executor_pretrain_steps > 0
+        pretraining = staged & (runner.steps < cfg.executor_pretrain_steps)
         env_state, (coord, steps) = jax.lax.scan(
-            lambda c, k: self._decision(params, c, k),
+            lambda c, k: self._decision(params, c, k, pretraining),
             runner.env_state,
             jax.random.split(k_roll, cfg.decisions_per_iteration),
         )
@@ -493,6 +526,11 @@ class HiTMAC:
             (params.executor, runner.opt.executor),
             jax.tree.map(groups, (steps, e_adv, e_ret)),
         )
+        # Stage 1 trains the executors alone, stage 2 the coordinator alone.
+        keep = lambda hold, new, old: jax.tree.map(lambda n, o: jnp.where(hold, o, n), new, old)
+        coordinator, opt_c = keep(pretraining, (coordinator, opt_c), (params.coordinator, runner.opt.coordinator))
+        frozen = staged & ~pretraining
+        executor, opt_e = keep(frozen, (executor, opt_e), (params.executor, runner.opt.executor))
         e_loss, e_pol, e_val = e_loss.mean(), e_pol.mean(), e_val.mean()
         metrics = {
             "train/episode_return": env_state.info["returned_episode_return"].mean(),
@@ -506,12 +544,14 @@ class HiTMAC:
             "train/executor_loss": e_loss,
             "train/executor_policy_loss": e_pol,
             "train/executor_value_loss": e_val,
+            "train/pretraining": pretraining.astype(jnp.float32),
         }
         runner = runner.replace(
             env_state=env_state,
             params=Params(coordinator=coordinator, executor=executor),
             opt=OptStates(coordinator=opt_c, executor=opt_e),
             key=key,
+            steps=runner.steps + self.steps_per_iteration,
         )
         return runner, metrics
 
@@ -526,6 +566,7 @@ def make_learner(config: Config, env) -> HiTMAC:
     c = config
     for name in ("num_envs", "decisions_per_iteration", "period", "hidden", "executor_batch_envs"):
         _check(getattr(c, name) >= 1, f"{name} must be >= 1, got {getattr(c, name)}")
+    _check(c.executor_pretrain_steps >= 0, f"executor_pretrain_steps must be >= 0, got {c.executor_pretrain_steps}")
     _check(
         c.num_envs % c.executor_batch_envs == 0,
         f"executor_batch_envs ({c.executor_batch_envs}) must divide num_envs ({c.num_envs})",

@@ -347,12 +347,12 @@ class Coverage(core.MultiAgentEnv):
         z = jnp.zeros(())
         return {"reward/coverage": z, "reward/energy": z, "covered_targets": z, "coverage_rate": z}
 
-    def _target_features(self, ph, task) -> jax.Array:
+    def _target_features(self, ph, task, mask: bool = True) -> jax.Array:
         """[N, M, 4]: cos/sin relative bearing, distance, perceived (all 0
-        where not perceived, with `mask_unseen`)."""
+        where not perceived, with `mask_unseen` and `mask`)."""
         bearing, dist, visible = self.view(ph, task)
         feats = jnp.stack([jnp.cos(bearing), jnp.sin(bearing), dist, visible.astype(jnp.float32)], -1)
-        if self.config.mask_unseen:
+        if self.config.mask_unseen and mask:
             feats = jnp.where(visible[..., None], feats, 0.0)
         return feats
 
@@ -392,6 +392,17 @@ class Coverage(core.MultiAgentEnv):
         (cos/sin bearing relative to the pan direction, distance, perceived;
         all 0 where the agent does not perceive it, with `mask_unseen`)."""
         return self._target_features(state.physics, state.task)[jnp.arange(self.num_agents), subtask]
+
+    def subtask_state(self, state) -> jax.Array:
+        """[A, S, 4]: every (sensor, target) pair's block as `subtask_obs` gives
+        it, unmasked: the centralised state's view of the pair, for critics and
+        coordinators that see the whole state."""
+        return self._target_features(state.physics, state.task, mask=False)
+
+    def subtask_in_range(self, state) -> jax.Array:
+        """[A, S] bool: target j is within sensor i's `sensor_range`, whatever
+        the pan direction (the targets a sensor can cover by panning, occlusion aside)."""
+        return self.view(state.physics, state.task)[1] <= self.config.sensor_range
 
     def _assigned(self, state, subtask):
         bearing, _, visible = self.view(state.physics, state.task)

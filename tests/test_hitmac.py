@@ -197,6 +197,7 @@ class _NoSubtasks:
         ({"gamma": 1.5}, "gamma"),
         ({"lr": 0.0}, "lr"),
         ({"executor_batch_envs": 3}, "executor_batch_envs .3. must divide num_envs .2."),
+        ({"executor_pretrain_steps": -1}, "executor_pretrain_steps"),
     ],
 )
 def test_make_learner_rejects_bad_config(env, overrides, field):
@@ -241,6 +242,41 @@ def test_executor_takes_one_step_per_env_group(env, batch_envs, steps):
     assert int(optax.tree_utils.tree_get(runner.opt.executor, "count")) == steps
     assert int(optax.tree_utils.tree_get(runner.opt.coordinator, "count")) == 1
     assert np.isfinite(metrics["train/executor_loss"])
+
+
+def _moved(before, after) -> float:
+    return max(float(jnp.abs(a - b).max()) for a, b in zip(jax.tree.leaves(after), jax.tree.leaves(before)))
+
+
+def test_two_stages_train_one_level_each(env):
+    # Stage 1 is one iteration (20 env steps): the executors alone, on every target
+    # (coverage-2x1's one target is in range of both sensors or at the episode's start);
+    # from the second iteration on, the coordinator alone.
+    learner = hitmac.make_learner(dataclasses.replace(TINY, executor_pretrain_steps=20), env)
+    iterate = jax.jit(learner.iterate)
+    r0 = jax.jit(learner.init)(jax.random.key(0))
+    r1, m1 = iterate(r0)
+    r2, m2 = iterate(r1)
+    assert int(r1.steps) == 20 and int(r2.steps) == 40
+    assert float(m1["train/pretraining"]) == 1.0 and float(m2["train/pretraining"]) == 0.0
+    assert _moved(r0.params.executor, r1.params.executor) > 0
+    assert _moved(r0.params.coordinator, r1.params.coordinator) == 0
+    assert _moved(r1.params.executor, r2.params.executor) == 0
+    assert _moved(r1.params.coordinator, r2.params.coordinator) > 0
+
+
+def test_stage_one_goals_are_every_target_then_those_in_range():
+    env = registry.make("coverage-2x5", backend="native")
+    learner = hitmac.make_learner(dataclasses.replace(TINY, period=10), env)
+    state = env.reset(jax.random.key(3))
+    _, dist, _ = env.view(state.physics, state.task)
+    assert learner.pretrain_goals(state).all()  # an episode's first step
+    later = state.replace(step_count=state.step_count + 10)
+    np.testing.assert_array_equal(learner.pretrain_goals(later), dist <= env.config.sensor_range)
+    # The coordinator's unmasked pair state agrees with the sensor's own block where it perceives.
+    full, seen = env.subtask_state(state), jnp.stack([env.subtask_obs(state, jnp.full(2, j)) for j in range(5)], 1)
+    visible = full[..., 3] > 0
+    np.testing.assert_allclose(jnp.where(visible[..., None], full, 0.0), seen, atol=1e-6)
 
 
 def tiny_train(runs_dir, name, **kw) -> train.TrainConfig:
