@@ -26,7 +26,8 @@ all agents, told apart by an agent-id one-hot input (agents are homogeneous
 robots; this keeps the parameter count independent of N).
 
 One iteration collects `rollout_steps` steps in each of `num_envs` envs and
-then does `updates_per_iteration` gradient updates of each level.
+then does `high_updates_per_iteration` gradient updates of the high level and
+`updates_per_iteration` of the low level.
 """
 
 from __future__ import annotations
@@ -51,7 +52,8 @@ class Config:
     rollout_steps: int = 10
     """Env steps per env per iteration."""
     updates_per_iteration: int = 40
-    """Gradient updates of each level per iteration, each on its own sampled batch:
+    """Gradient updates of the low level per iteration (the high level's are
+    `high_updates_per_iteration`), each on its own sampled batch:
     with the defaults one per 4 env steps, IQL's and QMIX's ratio. Measured on
     navigation-2-v1, 5 seeds (benchmarks/time_to_competence.py,
     experiments/LEARNING.md): normalised score 0.73 (worst seed 0.70) at 200k
@@ -60,6 +62,12 @@ class Config:
     (376 s against 952 s, on a shared machine); with 1 (one per 160 env steps,
     each transition sampled about 1.6 times before the 10,000-transition
     buffer overwrote it) one seed in five learned."""
+    high_updates_per_iteration: int = 40
+    """Gradient updates of the high level per iteration, each on its own sampled
+    batch: 40, as the low level, samples each decision about 640 times over its
+    life in the buffer (16 decisions an iteration at the defaults). 4 (one per 4
+    decisions) scored 0.62 (worst seed 0.46) on navigation-2-v1 at 200k env
+    steps against 40's 0.73 (0.70) (experiments/LEARNING.md)."""
     high_level_period: int = 10
     """c: the high level re-assigns an agent's sub-task after this many steps."""
     smdp: bool = False
@@ -553,23 +561,25 @@ class HMaAC:
         def gated(ready, new, old):
             return jax.tree.map(lambda n, o: jnp.where(ready, n, o), new, old)
 
-        def update(carry, keys):
+        # The two levels share no parameters, so their updates run as two scans.
+        def high_step(carry, keys):
             params, opt = carry
-            k_hs, k_hu, k_ls = keys
-            high_m = {}
-            if not cfg.flat:
-                batch = replay.sample(high_buffer, k_hs, cfg.batch_size)
-                new_p, new_o, high_m = self._high_update(params, opt, batch, k_hu)
-                ready = high_buffer.size >= cfg.batch_size
-                params, opt = gated(ready, new_p, params), gated(ready, new_o, opt)
-            new_p, new_o, low_m = self._low_update(params, opt, replay.sample(low_buffer, k_ls, cfg.batch_size))
-            ready = low_buffer.size >= cfg.batch_size
-            params, opt = gated(ready, new_p, params), gated(ready, new_o, opt)
-            return (params, opt), (high_m, low_m)
+            k_hs, k_hu = keys
+            new_p, new_o, m = self._high_update(params, opt, replay.sample(high_buffer, k_hs, cfg.batch_size), k_hu)
+            ready = high_buffer.size >= cfg.batch_size
+            return (gated(ready, new_p, params), gated(ready, new_o, opt)), m
 
-        k = cfg.updates_per_iteration
-        keys = (jax.random.split(k_hs, k), jax.random.split(k_hu, k), jax.random.split(k_ls, k))
-        (params, opt), (high_m, low_m) = jax.lax.scan(update, (params, runner.opt), keys)
+        def low_step(carry, k_ls):
+            params, opt = carry
+            new_p, new_o, m = self._low_update(params, opt, replay.sample(low_buffer, k_ls, cfg.batch_size))
+            ready = low_buffer.size >= cfg.batch_size
+            return (gated(ready, new_p, params), gated(ready, new_o, opt)), m
+
+        carry, high_m = (params, runner.opt), {}
+        if not cfg.flat:
+            k = cfg.high_updates_per_iteration
+            carry, high_m = jax.lax.scan(high_step, carry, (jax.random.split(k_hs, k), jax.random.split(k_hu, k)))
+        (params, opt), low_m = jax.lax.scan(low_step, carry, jax.random.split(k_ls, cfg.updates_per_iteration))
         high_m, low_m = jax.tree.map(jnp.mean, high_m), jax.tree.map(jnp.mean, low_m)
 
         metrics = {
@@ -600,6 +610,7 @@ def make_learner(config: Config, env) -> HMaAC:
         "num_envs",
         "rollout_steps",
         "updates_per_iteration",
+        "high_updates_per_iteration",
         "high_level_period",
         "buffer_size",
         "batch_size",

@@ -8,6 +8,7 @@ import jax
 import jax.numpy as jnp
 import learning
 import numpy as np
+import optax
 import pytest
 
 from algorithms import hmaac, replay
@@ -133,6 +134,7 @@ class _NoSubtasks:
     [
         (dict(num_envs=0), "num_envs"),
         (dict(high_level_period=0), "high_level_period"),
+        (dict(high_updates_per_iteration=0), "high_updates_per_iteration"),
         (dict(batch_size=20000), "batch_size"),
         (dict(buffer_size=64, num_envs=16, rollout_steps=10, batch_size=32), "buffer_size"),
         (dict(gamma=1.5), "gamma"),
@@ -158,6 +160,7 @@ def test_smoke_losses_finite_and_params_change(env):
         num_envs=4,
         rollout_steps=5,
         updates_per_iteration=2,
+        high_updates_per_iteration=1,
         high_level_period=2,
         batch_size=16,
         buffer_size=200,
@@ -182,6 +185,11 @@ def test_smoke_losses_finite_and_params_change(env):
     # (truncations bootstrap), and everyone picks anew at the next decision.
     hb = runner.high_buffer
     assert int(hb.size) == 40
+    # Each level updates once its buffer holds a batch: the high level from the second
+    # iteration (10 decisions an iteration), once each; the low level from the first, twice.
+    count = lambda opt: int(optax.tree_utils.tree_get(opt, "count"))
+    assert count(runner.opt.high_critic) == count(runner.opt.high_actor) == 3
+    assert count(runner.opt.low_critic) == count(runner.opt.low_actor) == 8
     np.testing.assert_allclose(hb.data.discount[:40], cfg.gamma**2, rtol=1e-6)
     assert not hb.data.terminated[:40].any()
     assert hb.data.next_due[:40].all()
