@@ -139,8 +139,8 @@ class Config:
     coordinator_pair_state: bool = False
     """The coordinator's pair rows hold `env.subtask_state` (each pair's unmasked
     features as the centralised state sees them, like the reference's true
-    bearing and distance) instead of the sensor's masked block, where the env
-    has it. Off: no better on coverage-2x5 (experiments/LEARNING.md)."""
+    bearing and distance) instead of the sensor's masked block; the env must
+    have `subtask_state`. Off: no better on coverage-2x5 (experiments/LEARNING.md)."""
 
 
 # -- the pieces, as pure functions (tested on hand-worked values) -----------
@@ -342,7 +342,7 @@ class HiTMAC:
         g = self.env.global_state(env_state)
         g = jnp.broadcast_to(g, (self.n, self.m, g.shape[-1]))
         pair = self.target_obs(env_state)
-        if self.config.coordinator_pair_state and hasattr(self.env, "subtask_state"):
+        if self.config.coordinator_pair_state:
             pair = self.env.subtask_state(env_state)
         return jnp.concatenate([g, self._ids(), pair], -1).reshape(self.n * self.m, -1)
 
@@ -580,6 +580,10 @@ def make_learner(config: Config, env) -> HiTMAC:
     missing = [a for a in SUBTASK_API if not hasattr(env, a)]
     _check(not missing, f"env: HiT-MAC needs the sub-task API; {type(env).__name__} lacks {missing}")
     _check(env.num_subtasks >= 1, f"env: num_subtasks must be >= 1, got {env.num_subtasks}")
+    _check(
+        not c.coordinator_pair_state or hasattr(env, "subtask_state"),
+        f"coordinator_pair_state needs env.subtask_state, which {type(env).__name__} lacks",
+    )
     _check(env.action_size >= 2, f"env: HiT-MAC needs discrete actions, action_size is {env.action_size}")
     length = env.config.episode_length
     _check(

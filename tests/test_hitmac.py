@@ -208,6 +208,9 @@ def test_make_learner_rejects_bad_config(env, overrides, field):
 def test_make_learner_needs_subtasks_and_whole_decisions(env):
     with pytest.raises(ValueError, match="sub-task API.*num_subtasks"):
         hitmac.make_learner(hitmac.Config(), _NoSubtasks())
+    nav = registry.make("navigation-2", backend="native")
+    with pytest.raises(ValueError, match="coordinator_pair_state needs env.subtask_state"):
+        hitmac.make_learner(dataclasses.replace(TINY, coordinator_pair_state=True), nav)
     with pytest.raises(ValueError, match="period .3. must divide the env's episode_length .20."):
         hitmac.make_learner(dataclasses.replace(TINY, period=3), env)
 
