@@ -427,8 +427,9 @@ class HiTMAC:
         rows = jax.vmap(self.coordinator_rows)(env_state)
         logits, value = jax.vmap(self.coordinator.apply, in_axes=(None, 0))(params.coordinator, rows)
         choice = jax.vmap(assign, in_axes=(0, 0, None))(logits, jax.random.split(k_a, cfg.num_envs), False)
-        goals = jax.vmap(self.pretrain_goals)(env_state).reshape(choice.shape)
-        choice = jnp.where(pretraining, goals, choice)
+        if cfg.executor_pretrain_steps > 0:
+            goals = jax.vmap(self.pretrain_goals)(env_state).reshape(choice.shape)
+            choice = jnp.where(pretraining, goals, choice)
         mask = choice.reshape(cfg.num_envs, self.n, self.m)
         env_state, (steps, team) = jax.lax.scan(
             lambda c, k: self._env_step(params, mask, c, k), env_state, jax.random.split(k_steps, cfg.period)

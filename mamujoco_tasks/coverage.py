@@ -292,10 +292,14 @@ class Coverage(core.MultiAgentEnv):
         hit = jax.vmap(jax.vmap(cast, in_axes=(None, 0)))(jnp.asarray(self.eye), unit)
         return hit < length
 
+    def _offsets(self, task: CoverageTask) -> jax.Array:
+        """[N, M, 2]: target j's position relative to sensor i."""
+        return task.targets[None, :, :] - self.sensor_pos.astype(np.float32)[:, None, :]
+
     def view(self, ph, task: CoverageTask) -> tuple[jax.Array, jax.Array, jax.Array]:
         """([N, M] bearing of target j relative to sensor i's pan direction,
         [N, M] distance, [N, M] bool: i covers j)."""
-        rel = task.targets[None, :, :] - self.sensor_pos.astype(np.float32)[:, None, :]
+        rel = self._offsets(task)
         dist = jnp.linalg.norm(rel, axis=-1)
         bearing = _wrap(jnp.arctan2(rel[..., 1], rel[..., 0]) - self.pan_direction(ph)[:, None])
         half_fov = np.radians(self.config.fov_deg) / 2
@@ -402,7 +406,7 @@ class Coverage(core.MultiAgentEnv):
     def subtask_in_range(self, state) -> jax.Array:
         """[A, S] bool: target j is within sensor i's `sensor_range`, whatever
         the pan direction (the targets a sensor can cover by panning, occlusion aside)."""
-        return self.view(state.physics, state.task)[1] <= self.config.sensor_range
+        return jnp.linalg.norm(self._offsets(state.task), axis=-1) <= self.config.sensor_range
 
     def _assigned(self, state, subtask):
         bearing, _, visible = self.view(state.physics, state.task)

@@ -218,6 +218,11 @@ def test_make_learner_needs_subtasks_and_whole_decisions(env):
 # -- runs ------------------------------------------------------------------------------------
 
 
+def _moved(before, after) -> float:
+    """The largest change of any leaf between two parameter trees."""
+    return max(float(jnp.abs(a - b).max()) for a, b in zip(jax.tree.leaves(after), jax.tree.leaves(before)))
+
+
 def test_smoke_losses_finite_and_params_change(learner):
     assert learner.steps_per_iteration == 20
     runner0 = jax.jit(learner.init)(jax.random.key(0))
@@ -230,9 +235,7 @@ def test_smoke_losses_finite_and_params_change(learner):
     for k in ("train/coordinator_loss", "train/executor_loss", "train/team_reward", "train/tracking_reward"):
         assert k in metrics
     for name in ("coordinator", "executor"):
-        before, after = getattr(runner0.params, name), getattr(runner.params, name)
-        moved = max(float(jnp.abs(a - b).max()) for a, b in zip(jax.tree.leaves(after), jax.tree.leaves(before)))
-        assert moved > 0, name
+        assert _moved(getattr(runner0.params, name), getattr(runner.params, name)) > 0, name
     assert 0.0 <= float(metrics["train/targets_per_sensor"]) <= 1.0  # coverage-2x1: one target
 
 
@@ -247,14 +250,9 @@ def test_executor_takes_one_step_per_env_group(env, batch_envs, steps):
     assert np.isfinite(metrics["train/executor_loss"])
 
 
-def _moved(before, after) -> float:
-    return max(float(jnp.abs(a - b).max()) for a, b in zip(jax.tree.leaves(after), jax.tree.leaves(before)))
-
-
 def test_two_stages_train_one_level_each(env):
-    # Stage 1 is one iteration (20 env steps): the executors alone, on every target
-    # (coverage-2x1's one target is in range of both sensors or at the episode's start);
-    # from the second iteration on, the coordinator alone.
+    # Stage 1 is one iteration (20 env steps): the executors alone, on the reference's
+    # goals; from the second iteration on, the coordinator alone.
     learner = hitmac.make_learner(dataclasses.replace(TINY, executor_pretrain_steps=20), env)
     iterate = jax.jit(learner.iterate)
     r0 = jax.jit(learner.init)(jax.random.key(0))
