@@ -427,7 +427,7 @@ class HiTMAC:
         rows = jax.vmap(self.coordinator_rows)(env_state)
         logits, value = jax.vmap(self.coordinator.apply, in_axes=(None, 0))(params.coordinator, rows)
         choice = jax.vmap(assign, in_axes=(0, 0, None))(logits, jax.random.split(k_a, cfg.num_envs), False)
-        if cfg.executor_pretrain_steps > 0:
+        if cfg.executor_pretrain_steps > 0:  # a Python bool: the default path has no goals
             goals = jax.vmap(self.pretrain_goals)(env_state).reshape(choice.shape)
             choice = jnp.where(pretraining, goals, choice)
         mask = choice.reshape(cfg.num_envs, self.n, self.m)
@@ -527,11 +527,10 @@ class HiTMAC:
             (params.executor, runner.opt.executor),
             jax.tree.map(groups, (steps, e_adv, e_ret)),
         )
-        # Stage 1 trains the executors alone, stage 2 the coordinator alone.
-        keep = lambda hold, new, old: jax.tree.map(lambda n, o: jnp.where(hold, o, n), new, old)
-        coordinator, opt_c = keep(pretraining, (coordinator, opt_c), (params.coordinator, runner.opt.coordinator))
-        frozen = staged & ~pretraining
-        executor, opt_e = keep(frozen, (executor, opt_e), (params.executor, runner.opt.executor))
+        if staged:  # stage 1 trains the executors alone, stage 2 the coordinator alone
+            keep = lambda hold, new, old: jax.tree.map(lambda n, o: jnp.where(hold, o, n), new, old)
+            coordinator, opt_c = keep(pretraining, (coordinator, opt_c), (params.coordinator, runner.opt.coordinator))
+            executor, opt_e = keep(~pretraining, (executor, opt_e), (params.executor, runner.opt.executor))
         e_loss, e_pol, e_val = e_loss.mean(), e_pol.mean(), e_val.mean()
         metrics = {
             "train/episode_return": env_state.info["returned_episode_return"].mean(),
