@@ -6,10 +6,10 @@ evaluates with eval.py, and (slow) learning on navigation-2 over five seeds."""
 from __future__ import annotations
 
 import dataclasses
-import time
 
 import jax
 import jax.numpy as jnp
+import learning
 import numpy as np
 import pytest
 
@@ -17,7 +17,7 @@ import algorithms
 import eval as eval_script
 import runs
 import train
-from algorithms import coma, common
+from algorithms import coma
 from mamujoco_tasks import make
 
 # -- the counterfactual advantage ----------------------------------------------
@@ -281,7 +281,6 @@ def test_eval_script(uninterrupted, capsys):
 
 # -- COMA learns ----------------------------------------------------------------
 
-LEARN_SEEDS = (0, 1, 2, 3, 4)  # fixed before the first run
 # The best of the four settings measured (the module's defaults but for the learning rates):
 LEARN = coma.Config(lr=1e-3, critic_lr=5e-4)
 
@@ -290,16 +289,19 @@ LEARN = coma.Config(lr=1e-3, critic_lr=5e-4)
 @pytest.mark.xfail(
     strict=True,
     raises=AssertionError,
-    reason="measured 2026-12-14: mean normalised score 0.375 (worst seed 0.298) at 200k steps, below 0.4",
+    reason="measured 2026-12-15: mean normalised score 0.387 (seeds 0-4), 0.374 (second set) at 200k steps: < 0.4",
 )
-def test_coma_learns_navigation_2(tmp_path):
-    """Five seeds vmapped in one train.py run on navigation-2 (latest version), 200k env
+@learning.BOTH_SEED_SETS
+def test_coma_learns_navigation_2(tmp_path, seeds):
+    """Five seeds vmapped in one train.py run on navigation-2 (latest version; the first
+    set fixed before the first run, the second drawn by rule: tests/learning.py), 200k env
     steps each, then greedy evaluation on 64 fresh episodes per seed, scored on the same
     episodes against the uniform random policy (0) and the scripted controller (1).
-    On the 2-core machine: 335 s in all (311 s training) at a 1-minute load average of 7 to 11,
-    12 to 15 minutes at ~28.
+    Measured 2026-12-15 (train.py 229 s and 249 s at load 4-6): seeds 0-4 mean 0.387 (worst
+    0.351), second set 0.374 (worst 0.327).
 
-    Measured (this run and scoring, through train.py with log_every 10k and `common.score_returns`), mean
+    The settings tried, on seeds 0-4 scored on the episodes of keys folded with the last
+    iteration (this test's first scoring, through train.py with log_every 10k), mean
     normalised score over the five seeds (worst seed): lr 5e-4 / critic 5e-4 (the reference's
     rates) 0.365 (0.32); lr 1e-3 / critic 5e-4 0.375 (0.298); that with 16 envs 0.369 (0.318).
     Training returns of every setting tried (also rollouts of 10 steps, and critic lr 1e-3)
@@ -307,34 +309,5 @@ def test_coma_learns_navigation_2(tmp_path):
     policies keep sharpening (max probability 0.6 -> 0.7-0.75): the greedy robots drift
     towards the landmarks but occupy one on 1-5% of final steps. Strict xfail: once COMA
     passes 0.4 here, this marker must go."""
-    cfg = train.TrainConfig(
-        task="navigation-2",
-        algo="coma",
-        seeds=LEARN_SEEDS,
-        total_steps=200_000,
-        backend="native",
-        eval_every=0,
-        eval_episodes=64,
-        checkpoint_every=0,
-        log_every=20_000,
-        runs_dir=str(tmp_path),
-        run_name="learn",
-        progress=False,
-    )
-    t0 = time.perf_counter()
-    result = train.main(cfg, LEARN)
-    wall = time.perf_counter() - t0
-    env = result.learner.env
-    _, eval_keys = common.seed_keys(LEARN_SEEDS)
-    keys = jax.vmap(jax.random.fold_in, in_axes=(0, None))(eval_keys, result.iteration)
-    params = result.learner.policy_params(result.runner)
-    scores = jax.jit(jax.vmap(lambda p, k: common.score_returns(result.learner, p, env, k, 64)))(params, keys)
-    score = np.asarray(scores["normalised_score"])
-    worst = int(np.argmin(score))
-    print(
-        f"coma navigation-2, {len(LEARN_SEEDS)} seeds x 200k steps in {wall:.0f} s: greedy "
-        f"{np.round(scores['return'], 1)}, random {np.round(scores['random_return'], 1)}, scripted "
-        f"{np.round(scores['scripted_return'], 1)}; normalised {np.round(score, 3)}, mean {score.mean():.3f}, "
-        f"worst seed {LEARN_SEEDS[worst]} ({score[worst]:.3f})"
-    )
-    assert score.mean() >= 0.4, score
+    out = learning.train_and_score("coma", LEARN, "navigation-2", 200_000, seeds, tmp_path)
+    assert out["normalised_score"].mean() >= 0.4, out

@@ -9,11 +9,11 @@ from __future__ import annotations
 import dataclasses
 import math
 import os
-import time
 import types
 
 import jax
 import jax.numpy as jnp
+import learning
 import numpy as np
 import pytest
 
@@ -266,46 +266,24 @@ def test_eval_script(uninterrupted, capsys):
 
 # -- MAAC learns -------------------------------------------------------------------
 
-LEARN_SEEDS = (0, 1, 2, 3, 4)  # fixed before the first run
 LEARN_CONFIG = maac.Config(critic_lr=1e-3, policy_lr=1e-3, batch_size=128)
 
 
 @pytest.mark.slow
-def test_maac_learns_navigation_2(tmp_path):
-    """Five seeds vmapped in one train.py run on navigation-2 (v1), 200k env
-    steps each (12.5k updates at one per 16 env steps), the reference's
-    learning rates (1e-3; the seed paper's 1e-4 is slower) and batch 128 (the
-    reference's 1024 costs 8x the time per update on CPU); greedy
-    normalised score (0 = uniform random, 1 = the scripted controller) on 64
-    fresh episodes per seed. Measured: 0.712, 0.701, 0.691, 0.666, 0.663
-    (mean 0.687; 0.25 at 40k steps, 0.50 at 80k). The whole test took 713 s
-    on 2 shared CPU cores at load 5-8 (30 min of training at load 6-35)."""
-    cfg = train.TrainConfig(
-        task="navigation-2",
-        algo="maac",
-        seeds=LEARN_SEEDS,
-        total_steps=200_000,
-        backend="native",
-        eval_every=0,
-        eval_episodes=64,
-        checkpoint_every=0,
-        log_every=20_000,
-        runs_dir=str(tmp_path),
-        run_name="learn",
-        progress=False,
-    )
-    t0 = time.perf_counter()
-    result = train.main(cfg, LEARN_CONFIG)
-    wall = time.perf_counter() - t0
-    learner = result.learner
-    params = learner.policy_params(result.runner)
-    keys = jax.vmap(jax.random.fold_in, in_axes=(0, None))(common.seed_keys(LEARN_SEEDS)[1], result.iteration)
-    scores = jax.jit(jax.vmap(lambda p, k: common.score_returns(learner, p, learner.env, k, 64)))(params, keys)
-    score = np.asarray(scores["normalised_score"])
-    worst = int(np.argmin(score))
-    ret, rnd, scr = (np.round(np.asarray(scores[k]), 1) for k in ("return", "random_return", "scripted_return"))
-    print(
-        f"maac navigation-2, {len(LEARN_SEEDS)} seeds x 200k steps in {wall:.0f} s: normalised {np.round(score, 3)} "
-        f"(return {ret}, random {rnd}, scripted {scr}); worst seed {LEARN_SEEDS[worst]}"
-    )
-    assert score.mean() >= 0.4 and score.min() >= 0.3, score
+@learning.BOTH_SEED_SETS
+def test_maac_learns_navigation_2(tmp_path, seeds):
+    """Five seeds vmapped in one train.py run on navigation-2 (v1; the first
+    set fixed before the first run, the second drawn by rule:
+    tests/learning.py), 200k env steps each (12.5k updates at one per 16 env
+    steps), the reference's learning rates (1e-3; the seed paper's 1e-4 is
+    slower) and batch 128 (the reference's 1024 costs 8x the time per update
+    on CPU); greedy normalised score (0 = uniform random, 1 = the scripted
+    controller) on 64 fresh episodes per seed. Pass: mean >= 0.4 and every
+    seed >= 0.3. Measured (2026-12-15, train.py 740 s each at load 6, two
+    other runs beside it): seeds 0-4 mean 0.644 (worst 0.615), second set
+    mean 0.650 (worst 0.579). Its first run, scored on other episodes (keys
+    folded with the last iteration, before this test took
+    tests/learning.py's), gave 0.687 (worst 0.663; 0.25 at 40k steps, 0.50
+    at 80k)."""
+    out = learning.train_and_score("maac", LEARN_CONFIG, "navigation-2", 200_000, seeds, tmp_path)
+    assert out["normalised_score"].mean() >= 0.4 and out["normalised_score"].min() >= 0.3, out

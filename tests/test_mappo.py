@@ -6,10 +6,10 @@ navigation-2 over five seeds."""
 from __future__ import annotations
 
 import dataclasses
-import time
 
 import jax
 import jax.numpy as jnp
+import learning
 import numpy as np
 import pytest
 
@@ -17,7 +17,7 @@ import algorithms
 import eval as eval_script
 import runs
 import train
-from algorithms import common, ippo, mappo
+from algorithms import ippo, mappo
 from mamujoco_tasks import make
 
 # -- the clipped surrogate ---------------------------------------------------
@@ -290,7 +290,6 @@ def test_eval_script(uninterrupted, capsys):
 
 # -- MAPPO learns ----------------------------------------------------------------
 
-LEARN_SEEDS = (0, 1, 2, 3, 4)  # fixed before the first run
 # The reference's MPE learning rate (7e-4, its spread script) and, for the 200k-step budget
 # (the reference trains 20M), a smaller batch and more epochs: 400 env steps per update, 15
 # epochs (the paper's choice for easy tasks), so 500 updates instead of 62 at the defaults.
@@ -301,38 +300,14 @@ LEARN_CONFIG = mappo.Config(num_envs=16, rollout_len=25, lr=7e-4, epochs=15)
 
 
 @pytest.mark.slow
-def test_mappo_learns_navigation_2(tmp_path):
-    """Five seeds vmapped in one train.py run, 200k env steps each; each seed's
-    greedy policy scored on 64 fresh episodes (never trained or evaluated on)
-    against the uniform random policy (0) and the scripted controller (1) on
-    the same episodes. Pass: mean normalised score over seeds >= 0.4."""
-    cfg = train.TrainConfig(
-        task="navigation-2",
-        algo="mappo",
-        seeds=LEARN_SEEDS,
-        total_steps=200_000,
-        backend="native",
-        eval_every=0,
-        eval_episodes=8,
-        checkpoint_every=0,
-        log_every=20_000,
-        runs_dir=str(tmp_path),
-        run_name="learn",
-        progress=False,
-    )
-    t0 = time.perf_counter()
-    result = train.main(cfg, LEARN_CONFIG)
-    wall = time.perf_counter() - t0
-    learner, env = result.learner, result.learner.env
-    _, eval_keys = common.seed_keys(LEARN_SEEDS)
-    keys = jax.vmap(jax.random.fold_in, in_axes=(0, None))(eval_keys, 10**6)  # not an iteration train.py used
-    score = jax.jit(jax.vmap(lambda p, k: common.score_returns(learner, p, env, k, 64)))
-    out = {k: np.asarray(v) for k, v in score(learner.policy_params(result.runner), keys).items()}
-    worst = int(np.argmin(out["normalised_score"]))
-    print(
-        f"mappo navigation-2, {len(LEARN_SEEDS)} seeds x 200k env steps, train.py wall {wall:.0f} s\n"
-        f"  greedy   {np.round(out['return'], 1)}\n  random   {np.round(out['random_return'], 1)}\n"
-        f"  scripted {np.round(out['scripted_return'], 1)}\n  score    {np.round(out['normalised_score'], 3)}, "
-        f"mean {out['normalised_score'].mean():.3f}, worst seed {LEARN_SEEDS[worst]}"
-    )
+@learning.BOTH_SEED_SETS
+def test_mappo_learns_navigation_2(tmp_path, seeds):
+    """Five seeds vmapped in one train.py run (the first set fixed before the
+    first run, the second drawn by rule: tests/learning.py), 200k env steps
+    each; each seed's greedy policy scored on 64 fresh episodes against the
+    uniform random policy (0) and the scripted controller (1) on the same
+    episodes. Pass: mean normalised score over seeds >= 0.4. Measured: seeds
+    0-4 mean 0.446 (worst 0.417); second set (2026-12-15, train.py 310 s at
+    load 4-6) mean 0.492 (worst 0.452)."""
+    out = learning.train_and_score("mappo", LEARN_CONFIG, "navigation-2", 200_000, seeds, tmp_path)
     assert out["normalised_score"].mean() >= 0.4, out

@@ -8,13 +8,13 @@ that resumes exactly, and (slow) learning on navigation-2 over five seeds."""
 from __future__ import annotations
 
 import dataclasses
-import time
 
 import jax
 import jax.numpy as jnp
+import learning
 import numpy as np
 import pytest
-from test_mappo import LEARN_CONFIG, LEARN_SEEDS
+from test_mappo import LEARN_CONFIG
 
 import runs
 import train
@@ -243,33 +243,5 @@ def test_recurrent_mappo_learns_navigation_2(tmp_path):
     0.446 (tests/test_mappo.py). navigation-2's observation is the whole state the robot needs,
     so the GRU has nothing to remember and costs sample efficiency here; the recurrent option
     is for partially observable tasks. Strict xfail: once it passes 0.4, this marker must go."""
-    cfg = train.TrainConfig(
-        task="navigation-2",
-        algo="mappo",
-        seeds=LEARN_SEEDS,
-        total_steps=200_000,
-        backend="native",
-        eval_every=0,
-        eval_episodes=8,
-        checkpoint_every=0,
-        log_every=20_000,
-        runs_dir=str(tmp_path),
-        run_name="learn",
-        progress=False,
-    )
-    t0 = time.perf_counter()
-    result = train.main(cfg, LEARN_RECURRENT)
-    wall = time.perf_counter() - t0
-    learner, env = result.learner, result.learner.env
-    _, eval_keys = common.seed_keys(LEARN_SEEDS)
-    keys = jax.vmap(jax.random.fold_in, in_axes=(0, None))(eval_keys, 10**6)  # not an iteration train.py used
-    score = jax.jit(jax.vmap(lambda p, k: common.score_returns(learner, p, env, k, 64)))
-    out = {k: np.asarray(v) for k, v in score(learner.policy_params(result.runner), keys).items()}
-    worst = int(np.argmin(out["normalised_score"]))
-    print(
-        f"recurrent mappo navigation-2, {len(LEARN_SEEDS)} seeds x 200k env steps, train.py wall {wall:.0f} s\n"
-        f"  greedy   {np.round(out['return'], 1)}\n  random   {np.round(out['random_return'], 1)}\n"
-        f"  scripted {np.round(out['scripted_return'], 1)}\n  score    {np.round(out['normalised_score'], 3)}, "
-        f"mean {out['normalised_score'].mean():.3f}, worst seed {LEARN_SEEDS[worst]}"
-    )
+    out = learning.train_and_score("mappo", LEARN_RECURRENT, "navigation-2", 200_000, learning.SEEDS, tmp_path)
     assert out["normalised_score"].mean() >= 0.4, out
