@@ -341,9 +341,8 @@ class HiTMAC:
         """[N M, G + N + M + K]: global state, ids of i and j, i's block of j."""
         g = self.env.global_state(env_state)
         g = jnp.broadcast_to(g, (self.n, self.m, g.shape[-1]))
-        pair = self.target_obs(env_state)
-        if self.config.coordinator_pair_state:
-            pair = self.env.subtask_state(env_state)
+        pair_block = self.env.subtask_state if self.config.coordinator_pair_state else self.target_obs
+        pair = pair_block(env_state)
         return jnp.concatenate([g, self._ids(), pair], -1).reshape(self.n * self.m, -1)
 
     def executor_rows(self, env_state, mask) -> jax.Array:

@@ -286,7 +286,5 @@ def test_recurrent_iql_learns_navigation_2(tmp_path):
     against random (0) and the scripted controller (1). Pass: mean
     normalised score >= 0.4. Measured (2026-12-14 16:39 UTC, load 1-1.4): mean
     0.494, worst seed 0.382, train.py 490 s."""
-    out = learning.train_and_score(
-        "iql", iql.Config(recurrent=True), "navigation-2", 200_000, (0, 1, 2, 3, 4), tmp_path
-    )
+    out = learning.train_and_score("iql", iql.Config(recurrent=True), "navigation-2", 200_000, learning.SEEDS, tmp_path)
     assert out["normalised_score"].mean() >= 0.4, out
