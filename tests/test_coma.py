@@ -9,12 +9,12 @@ import dataclasses
 
 import jax
 import jax.numpy as jnp
-import learning
 import numpy as np
 import pytest
 
 import algorithms
 import eval as eval_script
+import learning
 import runs
 import train
 from algorithms import coma

@@ -17,9 +17,9 @@ and scene.SceneConfig.solver_iterations, robots drifted 4 cm apart after 1 s.
 
 import numpy as np
 import pytest
-from golden import regenerate as golden
 
 import mamujoco_tasks as mt
+from golden import regenerate as golden
 
 POSITION_TOL = 5e-3  # m
 HEADING_TOL = 0.02  # rad

@@ -6,11 +6,11 @@ from __future__ import annotations
 import imageio.v2 as imageio
 import numpy as np
 import pytest
-from test_train import TINY_ALGO, tiny_cfg
 
 import eval as eval_script
 import train
 from algorithms import common
+from test_train import TINY_ALGO, tiny_cfg
 
 
 def reference_cfg(**kw) -> eval_script.EvalConfig:

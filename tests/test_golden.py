@@ -8,9 +8,9 @@ the files on purpose: `python -m tests.golden.regenerate`.
 
 import numpy as np
 import pytest
-from golden import regenerate as golden
 
 import mamujoco_tasks as mt
+from golden import regenerate as golden
 from mamujoco_tasks import navigation, registry
 
 # The files are written by the C engine, and the C engine replaying them on

@@ -6,11 +6,11 @@ import dataclasses
 
 import jax
 import jax.numpy as jnp
-import learning
 import numpy as np
 import optax
 import pytest
 
+import learning
 from algorithms import hmaac, replay
 from mamujoco_tasks import registry
 

@@ -10,10 +10,10 @@ import dataclasses
 
 import jax
 import jax.numpy as jnp
-import learning
 import numpy as np
 import pytest
 
+import learning
 import runs
 from algorithms import common, iql, networks, replay
 from mamujoco_tasks import make

@@ -11,15 +11,15 @@ import dataclasses
 
 import jax
 import jax.numpy as jnp
-import learning
 import numpy as np
 import pytest
-from test_mappo import LEARN_CONFIG
 
+import learning
 import runs
 import train
 from algorithms import common, ippo, mappo
 from mamujoco_tasks import make
+from test_mappo import LEARN_CONFIG
 
 # -- the unroll on a hand-made sequence -----------------------------------------
 

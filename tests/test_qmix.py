@@ -5,11 +5,11 @@ import dataclasses
 
 import jax
 import jax.numpy as jnp
-import learning
 import numpy as np
 import pytest
 
 import algorithms
+import learning
 from algorithms import qmix
 from mamujoco_tasks import make
 

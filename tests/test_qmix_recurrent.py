@@ -9,10 +9,10 @@ import dataclasses
 
 import jax
 import jax.numpy as jnp
-import learning
 import numpy as np
 import pytest
 
+import learning
 import runs
 from algorithms import common, qmix, replay, rps
 from mamujoco_tasks import make

@@ -8,11 +8,11 @@ import math
 
 import jax
 import jax.numpy as jnp
-import learning
 import numpy as np
 import pytest
 
 import algorithms
+import learning
 from algorithms import kmeans, rps
 from mamujoco_tasks import make, registry
 from mamujoco_tasks.scene import SceneConfig

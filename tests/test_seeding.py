@@ -8,9 +8,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from golden import regenerate as golden
 
 import mamujoco_tasks as mt
+from golden import regenerate as golden
 from mamujoco_tasks import physics as physics_lib
 from mamujoco_tasks import registry
 

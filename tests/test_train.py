@@ -17,12 +17,12 @@ import types
 
 import jax
 import jax.numpy as jnp
-import learning
 import numpy as np
 import pytest
 
 import algorithms
 import eval as eval_script
+import learning
 import runs
 import train
 from algorithms import common, iql, rps
