@@ -311,3 +311,20 @@ def test_mappo_learns_navigation_2(tmp_path, seeds):
     load 4-6) mean 0.492 (worst 0.452)."""
     out = learning.train_and_score("mappo", LEARN_CONFIG, "navigation-2", 200_000, seeds, tmp_path)
     assert out["normalised_score"].mean() >= 0.4, out
+
+
+# IPPO at MAPPO's learning configuration, with no settings of its own: the two differ only in
+# the value input, so the comparison between them is at equal tuning.
+LEARN_IPPO = ippo.Config(**{**dataclasses.asdict(LEARN_CONFIG), "value_input": "local"})
+
+
+@pytest.mark.slow
+@learning.BOTH_SEED_SETS
+def test_ippo_learns_navigation_2(tmp_path, seeds):
+    """MAPPO's learning test for IPPO (each value function sees its agent's own observation
+    only), on the same seed sets, budget and episodes. Pass: mean normalised score >= 0.4.
+    Measured 2026-12-18 (train.py 261 s and 201 s, load 1-2.5): seeds 0-4 mean 0.540 (worst
+    0.449), second set 0.547 (worst 0.450), above MAPPO's 0.446 and 0.492 at the same
+    settings."""
+    out = learning.train_and_score("ippo", LEARN_IPPO, "navigation-2", 200_000, seeds, tmp_path)
+    assert out["normalised_score"].mean() >= 0.4, out
