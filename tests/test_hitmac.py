@@ -13,9 +13,10 @@ import optax
 import pytest
 
 import eval as eval_script
+import learning
 import runs
 import train
-from algorithms import common, hitmac, mappo
+from algorithms import hitmac, mappo
 from mamujoco_tasks import registry
 
 LN2 = np.log(2.0)  # 0.693147
@@ -24,6 +25,8 @@ H_1 = -(0.75 * np.log(0.75) + 0.25 * np.log(0.25))  # entropy of (0.75, 0.25): 0
 # 20-step episodes, k = 5: four decisions an episode; one iteration is 2 envs x 2 decisions x 5 steps.
 TINY = hitmac.Config(num_envs=2, decisions_per_iteration=2, period=5, hidden=8, lr=1e-3)
 TINY_TASK = dict(episode_length=20)
+LEARN = hitmac.Config(lr=1e-3, hidden=64)
+"""The learning test's settings (experiments/TUNING.md: tried for it)."""
 
 
 # -- the assignment ------------------------------------------------------------
@@ -324,27 +327,20 @@ def test_trains_resumes_exactly_and_evaluates(whole, tmp_path, monkeypatch):
 @pytest.mark.xfail(
     strict=True,
     raises=AssertionError,
-    reason="measured mean 0.218 (0.585, -0.070, 0.184, 0.340, 0.050) at 180k env steps: below 0.3",
+    reason="measured 2026-12-18: mean normalised score -0.005 (seeds 0-4), 0.105 (second set) at 180k: < 0.3",
 )
-def test_learns_coverage_2x5():
-    """Budget: 1500 iterations x 6 envs x 20 steps = 180k env steps per seed, five seeds
-    vmapped in one run. Margin: the greedy hierarchy's mean normalised score over the seeds
-    (0 = uniform random, 1 = the scripted controller, on the same 16 episodes) is at least
-    0.3. Seeds 0-4, fixed before the first run. Its first run (2026-12-14, load 6-11) gave
-    0.126; with the executors at the reference's update ratio (one step per env's rollout)
-    0.218 (experiments/LEARNING.md): an expected failure until HiT-MAC learns here; an
-    unexpected pass fails the run."""
-    env = registry.make("coverage-2x5", backend="native")
-    cfg = hitmac.Config(lr=1e-3, hidden=64)
-    learner = hitmac.make_learner(cfg, env)
-    init_keys, eval_keys = common.seed_keys([0, 1, 2, 3, 4])
-    runner = jax.jit(jax.vmap(learner.init))(init_keys)
-    run = common.chunk_runner(learner)
-    for _ in range(3):
-        runner, metrics = run(runner, 500)
-    assert np.all(np.isfinite(metrics["train/coordinator_loss"]))
-    params = learner.policy_params(runner)
-    scores = jax.jit(jax.vmap(lambda p, k: common.score_returns(learner, p, env, k, 16)))(params, eval_keys)
-    score = np.asarray(scores["normalised_score"])
-    print(f"HiT-MAC normalised scores {np.round(score, 3)}, mean {score.mean():.3f}")
-    assert score.mean() >= 0.3, score
+@learning.BOTH_SEED_SETS
+def test_learns_coverage_2x5(tmp_path, seeds):
+    """Each seed set (tests/learning.py) vmapped in one train.py run on coverage-2x5,
+    180k env steps per seed (1500 iterations x 6 envs x 20 steps), then the greedy
+    hierarchy scored on 64 fresh episodes per seed against the uniform random policy (0)
+    and the scripted controller (1). Margin: mean normalised score >= 0.3. Its first run
+    (2026-12-14, load 6-11) gave 0.126 on seeds 0-4; with the executors at the reference's
+    update ratio (one step per env's rollout) 0.218, and 0.119 on the second set, each
+    scored on 16 episodes of the evaluation keys (experiments/LEARNING.md). Through
+    train.py and 64 fresh episodes (2026-12-18, mujoco 4.1.0, train.py 229 s and 185 s at
+    load 2-3): seeds 0-4 mean -0.005 (one seed at 0.30, the rest -0.16 to -0.03), second set
+    0.105 (one seed at 0.72, the rest -0.14 to 0.02). An expected failure until HiT-MAC
+    learns here; an unexpected pass fails the run."""
+    out = learning.train_and_score("hitmac", LEARN, "coverage-2x5", 180_000, seeds, tmp_path)
+    assert out["normalised_score"].mean() >= 0.3, out

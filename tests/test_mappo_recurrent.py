@@ -230,18 +230,21 @@ LEARN_RECURRENT = dataclasses.replace(LEARN_CONFIG, recurrent=True)
 @pytest.mark.xfail(
     strict=True,
     raises=AssertionError,
-    reason="measured 2026-12-14: mean normalised score 0.337 (worst seed 0.282) at 200k steps, below 0.4",
+    reason="measured: mean normalised score 0.337 (seeds 0-4), 0.340 (second set) at 200k steps, below 0.4",
 )
-def test_recurrent_mappo_learns_navigation_2(tmp_path):
-    """Five seeds vmapped in one train.py run, 200k env steps each, recurrent actor and critic;
-    each seed's greedy policy scored on 64 fresh episodes against the uniform random policy (0)
-    and the scripted controller (1) on the same episodes. Pass: mean normalised score over
-    seeds >= 0.4 (the feed-forward test's threshold).
+@learning.BOTH_SEED_SETS
+def test_recurrent_mappo_learns_navigation_2(tmp_path, seeds):
+    """Each seed set (tests/learning.py) vmapped in one train.py run, 200k env steps per
+    seed, recurrent actor and critic; each seed's greedy policy scored on 64 fresh episodes
+    against the uniform random policy (0) and the scripted controller (1) on the same
+    episodes. Pass: mean normalised score over seeds >= 0.4 (the feed-forward test's threshold).
 
     Measured 2026-12-14 (515 s of train.py at a 1-minute load of 2 to 4): scores 0.326, 0.282,
     0.345, 0.376, 0.356, mean 0.337, where the feed-forward learner at the same settings gets
-    0.446 (tests/test_mappo.py). navigation-2's observation is the whole state the robot needs,
-    so the GRU has nothing to remember and costs sample efficiency here; the recurrent option
-    is for partially observable tasks. Strict xfail: once it passes 0.4, this marker must go."""
-    out = learning.train_and_score("mappo", LEARN_RECURRENT, "navigation-2", 200_000, learning.SEEDS, tmp_path)
+    0.446 (tests/test_mappo.py); the second set (2026-12-18, 591 s, mujoco 4.1.0) mean 0.340
+    (worst 0.282), against the feed-forward learner's 0.492. navigation-2's observation is
+    the whole state the robot needs, so the GRU has nothing to remember and costs sample
+    efficiency here; the recurrent option is for partially observable tasks. Strict xfail:
+    once it passes 0.4, this marker must go."""
+    out = learning.train_and_score("mappo", LEARN_RECURRENT, "navigation-2", 200_000, seeds, tmp_path)
     assert out["normalised_score"].mean() >= 0.4, out
