@@ -109,8 +109,10 @@ def test_next_value_continues_the_critic_state(rollouts):
 @pytest.mark.parametrize("which", ["first", "second"])
 def test_chunked_unroll_reproduces_the_rollout(rollouts, learner, which):
     """Chunks unrolled from the stored hidden states, with the episode starts, give the log-probs
-    and values of collection (measured: log-probs bit-equal, values within 2.4e-7, float
-    rounding of other batch shapes): the first ratio is 1, no sample is clipped."""
+    and values of collection (measured: log-probs bit-equal, values within 2.4e-7 on one host
+    and 1.01e-6 on another, float rounding of other batch shapes; the bound, 1e-5, is ten
+    times below what the two wrong unrolls below move): the first ratio is 1, no sample is
+    clipped."""
     runner, traj = rollouts[which][:2]
     zeros = jnp.zeros(traj.action.shape)
     data = learner.samples(traj, zeros, zeros)
@@ -119,7 +121,7 @@ def test_chunked_unroll_reproduces_the_rollout(rollouts, learner, which):
     logits, value = outputs(runner.params, data)
     log_prob = jnp.take_along_axis(jax.nn.log_softmax(logits), data.action[..., None], axis=-1)[..., 0]
     np.testing.assert_allclose(log_prob, data.log_prob, rtol=0, atol=1e-6)
-    np.testing.assert_allclose(value, data.value, rtol=0, atol=1e-6)
+    np.testing.assert_allclose(value, data.value, rtol=0, atol=1e-5)
     _, metrics = jax.jit(learner.loss)(runner.params, data)
     assert abs(float(metrics["train/approx_kl"])) < 1e-6 and float(metrics["train/clip_frac"]) == 0.0
     # The check can fail: unrolled from zero states instead (the reference's bug when chunks cross
