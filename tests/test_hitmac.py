@@ -224,10 +224,11 @@ def test_coordinator_pair_state_rows_see_unmasked_pairs(learner, env):
     is unseen. Everything before the block (global state, ids) is the same."""
     paired = hitmac.make_learner(dataclasses.replace(TINY, coordinator_pair_state=True), env)
     states = jax.vmap(env.reset)(jax.random.split(jax.random.key(0), 8))
-    k = env.subtask_state(jax.tree.map(lambda x: x[0], states)).shape[-1]
-    rows = jax.vmap(paired.coordinator_rows)(states).reshape(8, 2, 1, -1)  # coverage-2x1
-    masked = jax.vmap(learner.coordinator_rows)(states).reshape(8, 2, 1, -1)
-    np.testing.assert_array_equal(rows[..., -k:], jax.vmap(env.subtask_state)(states))
+    pair = jax.vmap(env.subtask_state)(states)  # [8, 2, 1, K]: coverage-2x1
+    k = pair.shape[-1]
+    rows = jax.vmap(paired.coordinator_rows)(states).reshape(pair.shape[:-1] + (-1,))
+    masked = jax.vmap(learner.coordinator_rows)(states).reshape(pair.shape[:-1] + (-1,))
+    np.testing.assert_array_equal(rows[..., -k:], pair)
     np.testing.assert_array_equal(masked[..., -k:], jax.vmap(learner.target_obs)(states))
     np.testing.assert_array_equal(rows[..., :-k], masked[..., :-k])
     # Some sensor does not perceive the target in some of the 8 resets: the two blocks differ.
