@@ -21,6 +21,10 @@ import pytest
 import mamujoco_tasks as mt
 from golden import regenerate as golden
 
+# One worker replays each golden episode once for both modules (golden.replay
+# is cached per process): pytest's `--dist loadgroup` keeps the group together.
+pytestmark = pytest.mark.xdist_group("golden_replays")
+
 POSITION_TOL = 5e-3  # m
 HEADING_TOL = 0.02  # rad
 JOINT_TOL = 1e-4  # rad

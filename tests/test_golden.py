@@ -13,6 +13,10 @@ import mamujoco_tasks as mt
 from golden import regenerate as golden
 from mamujoco_tasks import navigation, registry
 
+# One worker replays each golden episode once for both modules (golden.replay
+# is cached per process): pytest's `--dist loadgroup` keeps the group together.
+pytestmark = pytest.mark.xdist_group("golden_replays")
+
 # The files are written by the C engine, and the C engine replaying them on
 # the machine that wrote them is bit-identical (test_seeding). What 1e-5
 # leaves room for: another CPU, compiler or MuJoCo patch release moving the

@@ -58,6 +58,13 @@ ACTION_SEED_OFFSET = 1000
 # cut that by about a third (23 s -> 14 s on navigation-2) and move results by
 # float32 rounding only (2e-6 measured).
 _FAST_COMPILE = {"xla_backend_optimization_level": 0, "xla_llvm_disable_expensive_passes": True}
+# The C engine's replays are bit-identical on the machine that wrote them, but
+# the float32 controls XLA computes for it move by a rounding under the fast
+# options, which contact-rich episodes grow past 1e-5 (1.1e-5 on
+# navigation-6-v0 by step 52). They compile with XLA's default pipeline, as
+# when the files were written, even where the test session asks for the fast
+# one (tests/conftest.py).
+_DEFAULT_COMPILE = {"xla_backend_optimization_level": 3, "xla_llvm_disable_expensive_passes": False}
 
 
 def golden_path(task: str) -> Path:
@@ -107,7 +114,7 @@ def rollout(env: mt.MultiAgentEnv, actions: np.ndarray, seed: int) -> dict[str, 
 
     args = (jax.random.key(seed), jnp.asarray(actions, jnp.int32))
     lowered = jax.jit(run).lower(*args)
-    compiled = lowered.compile(_FAST_COMPILE) if env.backend.name == "mjx" else lowered.compile()
+    compiled = lowered.compile(_FAST_COMPILE if env.backend.name == "mjx" else _DEFAULT_COMPILE)
     return {k: np.asarray(v) for k, v in compiled(*args).items()}
 
 

@@ -1,0 +1,29 @@
+"""Test-session settings, applied before any test module imports JAX.
+
+Most of the suite's time is XLA compiling small programs that then run for
+a few steps, so the tests compile with XLA's cheap pipeline (no backend
+optimisation passes). Measured on the 2-core machine of 2026-12-18, quiet:
+the default suite takes 10.6 minutes instead of 22 (18 CPU-minutes instead
+of 39); tests/test_qmix.py and tests/test_mjx_batch.py alone 65 s instead
+of 146 s. The programs compute the same things, only slower, which these
+short runs do not feel. Float rounding may differ in the last bits; the
+golden C-engine replays, whose contact-rich episodes grow such a difference
+past their bound, compile with XLA's default pipeline (tests/golden).
+Subprocesses (train.py, eval.py, Ray workers) inherit the setting through
+the environment. Set XLA_FLAGS yourself with an optimisation level to test
+with another pipeline; the slow learning tests (`-m slow`) keep XLA's
+default, as training does.
+"""
+
+import os
+
+FAST_COMPILE_FLAGS = "--xla_backend_optimization_level=0 --xla_llvm_disable_expensive_passes=true"
+
+
+def pytest_configure(config):
+    flags = os.environ.get("XLA_FLAGS", "")
+    # JAX reads XLA_FLAGS when its first backend starts, not on import, and
+    # this hook runs before any test module is collected.
+    selects_slow = "slow" in (config.getoption("markexpr") or "").replace("not slow", "")
+    if "xla_backend_optimization_level" not in flags and not selects_slow:
+        os.environ["XLA_FLAGS"] = f"{flags} {FAST_COMPILE_FLAGS}".strip()
