@@ -13,7 +13,8 @@ multiples of `iterations_per_chunk` (from `log_every`), evaluations and
 checkpoints happen only there, so a resumed run retraces the same chunks as
 one that was never stopped and ends with the same runner.
 
-Written under `runs/<name>/`: `config.json` (both configs, resolved),
+Written under `runs/<name>/`: `config.json` (both configs, resolved, and
+the Python, library and platform versions the run started under),
 `train.csv` and `eval.csv` (one row per seed per chunk / evaluation),
 TensorBoard events (means over seeds), and `checkpoints/` (orbax). For a
 learner with the optional method `roles(runner) -> [A] int32` (the role of
@@ -26,9 +27,11 @@ from __future__ import annotations
 import csv
 import dataclasses
 import functools
+import importlib.metadata
 import json
 import math
 import os
+import platform
 import sys
 import time
 import typing
@@ -215,13 +218,53 @@ def _to_tuple(v):
     return tuple(_to_tuple(x) for x in v) if isinstance(v, list) else v
 
 
+SOFTWARE = ("jax", "jaxlib", "mujoco", "mujoco-mjx", "flax", "optax", "numpy")
+"""The distributions whose versions a run records: its numbers reproduce bit for bit only
+under the same ones (and the same CPU); under others, only in distribution."""
+
+
+def software() -> dict[str, str]:
+    """Python, the versions of `SOFTWARE`, and the platform, as config.json records them."""
+    out = {"python": platform.python_version()}
+    for name in SOFTWARE:
+        try:
+            out[name] = importlib.metadata.version(name)
+        except importlib.metadata.PackageNotFoundError:
+            out[name] = "not installed"
+    out["platform"] = f"{platform.system()} {platform.machine()}"
+    out["jax_backend"] = jax.default_backend()
+    return out
+
+
 def save_config(run_dir: str, cfg: TrainConfig, algo_cfg: Any, schedule: Schedule) -> None:
+    """Writes config.json. A resumed run keeps the software its run started under and
+    appends what each resumption ran under when that differs, with a warning: the run
+    then continues, but not bit-identically to one that was never stopped."""
+    path = os.path.join(run_dir, "config.json")
+    now = software()
+    started, resumed = now, []
+    if cfg.resume is not None and os.path.isfile(path):
+        with open(path) as f:
+            saved = json.load(f)
+        started, resumed = saved.get("software", now), saved.get("software_resumed", [])
+        changed = {k: (started.get(k), v) for k, v in now.items() if started.get(k) != v}
+        if changed:
+            resumed = [*resumed, now]
+            what = ", ".join(f"{k} {a} -> {b}" for k, (a, b) in changed.items())
+            print(
+                f"warning: resuming under other software than the run started with ({what}); "
+                "it continues, but not bit-identically to an uninterrupted run",
+                file=sys.stderr,
+            )
     data = {
         "train": dataclasses.asdict(cfg),
         "algo_config": dataclasses.asdict(algo_cfg),
         "derived": schedule._asdict(),
+        "software": started,
     }
-    with open(os.path.join(run_dir, "config.json"), "w") as f:
+    if resumed:
+        data["software_resumed"] = resumed
+    with open(path, "w") as f:
         json.dump(data, f, indent=2)
 
 

@@ -11,12 +11,14 @@ import csv
 import dataclasses
 import json
 import os
+import shutil
 import subprocess
 import sys
 import types
 
 import jax
 import jax.numpy as jnp
+import mujoco
 import numpy as np
 import pytest
 
@@ -235,6 +237,8 @@ def test_run_writes_csv_tensorboard_config_and_checkpoints(uninterrupted):
         saved = json.load(f)
     assert saved["train"]["task"] == "navigation-2" and saved["train"]["backend"] == "native"
     assert saved["algo_config"] == json.loads(json.dumps(dataclasses.asdict(TINY_ALGO)))
+    assert saved["software"]["jax"] == jax.__version__ and saved["software"]["jax_backend"] == "cpu"
+    assert saved["software"]["mujoco"] == mujoco.__version__ and "software_resumed" not in saved
     cfg, algo_cfg = train.load_config(d)
     assert algo_cfg == TINY_ALGO and cfg.total_steps == 40 and cfg.run_name == "whole"
     with open(os.path.join(d, "train.csv")) as f:
@@ -268,6 +272,23 @@ def test_resume_rejects_changed_settings(uninterrupted):
         train.setup(train.TrainConfig(resume=uninterrupted.run_dir, task="navigation-3"))
     with pytest.raises(ValueError, match="not a run directory"):
         train.setup(train.TrainConfig(resume="/nonexistent/run"))
+
+
+def test_resume_under_other_software_warns_and_records_it(uninterrupted, tmp_path, monkeypatch, capsys):
+    run_dir = tmp_path / "moved"
+    run_dir.mkdir()
+    shutil.copy(os.path.join(uninterrupted.run_dir, "config.json"), run_dir)
+    started = train.software()
+    train.setup(train.TrainConfig(resume=str(run_dir), progress=False))
+    assert "warning" not in capsys.readouterr().err  # same software: nothing to say
+    monkeypatch.setattr(train, "software", lambda: {**started, "mujoco": "9.9.9"})
+    train.setup(train.TrainConfig(resume=str(run_dir), progress=False))
+    err = capsys.readouterr().err
+    assert f"mujoco {started['mujoco']} -> 9.9.9" in err and "not bit-identically" in err
+    with open(run_dir / "config.json") as f:
+        saved = json.load(f)
+    assert saved["software"] == started  # what the run started under stays
+    assert [r["mujoco"] for r in saved["software_resumed"]] == ["9.9.9"]
 
 
 def test_eval_script_prints_bootstrap_interval(uninterrupted, tmp_path, capsys):
