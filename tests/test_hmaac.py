@@ -257,3 +257,19 @@ def test_learns_coverage_2x5(tmp_path, seeds):
     set mean 0.662, worst 0.637."""
     out = learning.train_and_score("hmaac", hmaac.Config(), "coverage-2x5", 200_000, seeds, tmp_path)
     assert out["normalised_score"].mean() >= 0.5, out
+
+
+def test_levels_probe_fixes_the_assignment_and_counts_its_spread(env):
+    from experiments import hmaac_levels
+
+    learner = hmaac.make_learner(hmaac.Config(hidden=(8,)), env)
+    params = learner.policy_params(jax.jit(learner.init)(jax.random.key(0)))
+    key = jax.random.key(1)
+    state = env.reset(key)
+    fixed = hmaac_levels.FixedAssignment(learner)
+    actions, _ = fixed.act(params, fixed.policy_init(params, state, key), state, key, True)
+    want, _ = learner._low_act(params.low_actor, state, jnp.arange(2, dtype=jnp.int32), key, True)
+    np.testing.assert_array_equal(actions, want)  # robot i is sent to landmark i
+    out = jax.jit(lambda k: hmaac_levels.levels(learner, params, env, k, 4))(key)
+    assert np.isfinite(out["learned"]) and np.isfinite(out["fixed"])
+    assert 1.0 <= float(out["spread"]) <= 2.0
