@@ -4,12 +4,14 @@ at the same batch, and peak memory.
 
     python benchmarks/train_speed.py                                  # every algo, navigation-6 and foraging-10
     python benchmarks/train_speed.py --algos iql --tasks navigation-6 --results benchmarks/RESULTS.md
+    python benchmarks/train_speed.py --algos mappo --tasks navigation-6 --overrides epochs=1   # what the epochs cost
 
 Each (algo, task) row runs in its own subprocess, so its peak memory is its
 own: `resource.getrusage(RUSAGE_SELF).ru_maxrss` of that process (peak
 resident set of the whole process: Python, XLA compilation, buffers), read
-at its end. In the child: the learner is built from its default `Config`
-(so the batch is the algorithm's default `num_envs`) on the env train.py
+at its end. In the child: the learner is built from its default `Config`,
+with `--overrides` applied (so the batch is the algorithm's default `num_envs`
+unless overridden) on the env train.py
 builds (`registry.make(task, backend)`); one jitted `lax.scan` of
 `--chunk-steps` env steps of `learner.iterate` is compiled and run until
 `--warmup-steps` env steps are behind it (so updates have started). The env
@@ -23,6 +25,7 @@ not registered are skipped with a note.
 
 from __future__ import annotations
 
+import ast
 import dataclasses
 import datetime
 import json
@@ -57,6 +60,9 @@ class Args:
     """Seeds vmapped side by side, as train.py and the experiment presets run
     them; the rates are summed over seeds and the bare env runs at
     num_envs x seeds."""
+    overrides: tuple[str, ...] = ()
+    """Config fields of every timed algorithm as field=value (Python literals), to
+    see what a setting costs; the rows name them."""
     results: str | None = None
     """Append the table, under its own heading, to this markdown file."""
     child: str | None = None
@@ -73,7 +79,7 @@ def measure(algo: str, task: str, a: Args) -> dict:
 
     env = registry.make(task, backend=a.backend)
     module = algorithms.get(algo)
-    learner = module.make_learner(module.Config(), env)
+    learner = module.make_learner(module.Config(**parse_overrides(a.overrides)), env)
     spi, num_envs = learner.steps_per_iteration, learner.config.num_envs
     iters = max(1, math.ceil(a.chunk_steps / spi))
     run_chunk = common.chunk_runner(learner)
@@ -119,7 +125,7 @@ def measure(algo: str, task: str, a: Args) -> dict:
     train_sps = iters * spi * a.seeds / min(train_s)
     env_sps = steps * num_envs / min(env_s)
     return {
-        "algo": algo,
+        "algo": label(algo, a),
         "task": task,
         "num_envs": num_envs,
         "seeds": a.seeds,
@@ -131,6 +137,23 @@ def measure(algo: str, task: str, a: Args) -> dict:
         "peak_rss_mib": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
         "losses_finite": losses_finite,
     }
+
+
+def parse_overrides(overrides: tuple[str, ...]) -> dict:
+    out = {}
+    for kv in overrides:
+        k, sep, v = kv.partition("=")
+        if not sep:
+            raise SystemExit(f"error: overrides: expected field=value, got {kv!r}")
+        try:
+            out[k] = ast.literal_eval(v)
+        except (ValueError, SyntaxError):
+            out[k] = v  # a bare string, e.g. value_input=local
+    return out
+
+
+def label(algo: str, a: Args) -> str:
+    return f"{algo} ({', '.join(a.overrides)})" if a.overrides else algo
 
 
 def table(rows: list[dict]) -> str:
@@ -167,6 +190,7 @@ def main(a: Args) -> None:
     for name in ("chunk_steps", "repeats", "seeds"):
         if getattr(a, name) < 1:
             raise SystemExit(f"error: {name} must be >= 1, got {getattr(a, name)}")
+    parse_overrides(a.overrides)
     import algorithms
     from mamujoco_tasks import registry
 
@@ -185,11 +209,13 @@ def main(a: Args) -> None:
             cmd = [sys.executable, os.path.abspath(__file__), "--child", f"{algo}:{task}"]
             cmd += ["--backend", a.backend, "--chunk-steps", str(a.chunk_steps)]
             cmd += ["--warmup-steps", str(a.warmup_steps), "--repeats", str(a.repeats), "--seeds", str(a.seeds)]
+            if a.overrides:
+                cmd += ["--overrides", *a.overrides]
             proc = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True)
             row = next((json.loads(ln[4:]) for ln in proc.stdout.splitlines() if ln.startswith("ROW ")), None)
             if row is None:
                 err = (proc.stderr.strip().splitlines() or ["no output"])[-1]
-                row = {"algo": algo, "task": task, "error": f"failed: {err[:150]}"}
+                row = {"algo": label(algo, a), "task": task, "error": f"failed: {err[:150]}"}
             rows.append(row)
             print(table([row]).splitlines()[-1], flush=True)
     text = table(rows)
