@@ -13,11 +13,17 @@ controller) of:
   assignment, agent i to sub-task i mod S (on navigation, robot i to
   landmark i: the scripted controller's assignment).
 
-And how spread the greedy high level's assignment is: the mean number of
-distinct sub-tasks its argmax gives the agents on reset states, of
-min(A, S). Where `fixed` scores well above `learned`, the low level can
-reach goals the high level does not hand out; where the spread is near 1,
-the high level sends every agent to one sub-task.
+And, on reset states, how spread the greedy high level's assignment is
+(the mean number of distinct sub-tasks its argmax gives the agents, of
+min(A, S)) and what its critic says about it: with the others held at that
+assignment, the range of agent i's value over its own sub-tasks (the
+smaller of the twin critics, `Q range`), and how often agent i's greedy
+pick is that value's argmax (`follows Q`). Where `fixed` scores well above
+`learned`, the low level can reach goals the high level does not hand out;
+where the spread is near 1, the high level sends every agent to one
+sub-task; where the actor does not follow its critic and the range is
+small next to the critic's TD error (train.csv, `train/high_critic_loss`),
+the critic does not tell the sub-tasks apart.
 """
 
 from __future__ import annotations
@@ -52,26 +58,36 @@ class FixedAssignment:
         return actions, carry
 
 
-def assignment_spread(learner, params, env, key: jax.Array, states: int) -> jax.Array:
-    """`[]` mean number of distinct sub-tasks the greedy high level assigns the
-    agents on `states` reset states."""
+def high_level_on_resets(learner, runner, env, key: jax.Array, states: int) -> dict[str, jax.Array]:
+    """On `states` reset states, means of: `"spread"`, the distinct sub-tasks the
+    greedy high level assigns the agents; `"q_range"`, max - min over agent i's
+    own sub-tasks of the smaller twin critic, the others at the greedy assignment;
+    `"follows_q"`, the fraction of agents whose greedy pick is that critic's argmax."""
+    params = runner.params
 
     def one(k):
-        s = env.reset(k)
-        logits = learner.high_actor.apply(params.high_actor, learner._high_actor_in(env.global_state(s)))
-        return (jax.nn.one_hot(logits.argmax(-1), learner.s).sum(0) > 0).sum()
+        gstate = env.global_state(env.reset(k))
+        pick = learner.high_actor.apply(params.high_actor, learner._high_actor_in(gstate)).argmax(-1)
+        q = learner._twin(params.high_critic, learner._high_critic_in(gstate, pick)).min(0)  # [A, S]
+        return {
+            "spread": (jax.nn.one_hot(pick, learner.s).sum(0) > 0).sum().astype(jnp.float32),
+            "q_range": (q.max(-1) - q.min(-1)).mean(),
+            "follows_q": (pick == q.argmax(-1)).mean(),
+        }
 
-    return jax.vmap(one)(jax.random.split(key, states)).mean()
+    return jax.tree.map(jnp.mean, jax.vmap(one)(jax.random.split(key, states)))
 
 
-def levels(learner, params, env, key: jax.Array, episodes: int) -> dict[str, jax.Array]:
-    """For one seed: `{"learned", "fixed"}` normalised scores on the same
-    episodes and the greedy assignment's `"spread"`. Jittable; vmap over seeds."""
-    k_score, k_spread = jax.random.split(key)
+def levels(learner, runner, env, key: jax.Array, episodes: int) -> dict[str, jax.Array]:
+    """For one seed's runner: `{"learned", "fixed"}` normalised scores on the
+    same episodes, and `high_level_on_resets` on as many reset states.
+    Jittable; vmap over seeds."""
+    k_score, k_resets = jax.random.split(key)
+    params = learner.policy_params(runner)
     return {
         "learned": common.score_returns(learner, params, env, k_score, episodes)["normalised_score"],
         "fixed": common.score_returns(FixedAssignment(learner), params, env, k_score, episodes)["normalised_score"],
-        "spread": assignment_spread(learner, params, env, k_spread, episodes),
+        **high_level_on_resets(learner, runner, env, k_resets, episodes),
     }
 
 
@@ -86,16 +102,18 @@ def main(argv=None) -> dict[str, np.ndarray]:
     if cfg.algo != "hmaac" or learner.config.flat:
         p.error(f"run_dir: {args.run_dir} is not a hierarchical HMaAC run (algo {cfg.algo})")
     seeds = list(cfg.seeds or (cfg.seed,))
-    params = jax.vmap(learner.policy_params)(runner)
     keys = jax.random.split(jax.random.key(args.key), len(seeds))
-    out = jax.jit(jax.vmap(lambda q, k: levels(learner, q, env, k, args.episodes)))(params, keys)
+    out = jax.jit(jax.vmap(lambda r, k: levels(learner, r, env, k, args.episodes)))(runner, keys)
     out = {k: np.asarray(v) for k, v in out.items()}
     steps = iteration * learner.steps_per_iteration
-    print(f"{cfg.task}, {steps} env steps per seed, {args.episodes} episodes per seed")
-    print(f"seed     learned   fixed    spread (of {min(learner.n, learner.s)})")
-    for i, s in enumerate(seeds):
-        print(f"{s:<8} {out['learned'][i]:7.3f} {out['fixed'][i]:7.3f} {out['spread'][i]:8.2f}")
-    print(f"mean     {out['learned'].mean():7.3f} {out['fixed'].mean():7.3f} {out['spread'].mean():8.2f}")
+    print(f"{cfg.task}, {steps} env steps per seed, {args.episodes} episodes (and reset states) per seed")
+    print(f"seed     learned   fixed  spread (of {min(learner.n, learner.s)})  Q range  follows Q")
+    for label, row in [*((str(s), {k: v[i] for k, v in out.items()}) for i, s in enumerate(seeds)), ("mean", None)]:
+        row = row or {k: v.mean() for k, v in out.items()}
+        print(
+            f"{label:<8} {row['learned']:7.3f} {row['fixed']:7.3f} {row['spread']:13.2f} "
+            f"{row['q_range']:8.2f} {row['follows_q']:10.2f}"
+        )
     return out
 
 

@@ -263,13 +263,15 @@ def test_levels_probe_fixes_the_assignment_and_counts_its_spread(env):
     from experiments import hmaac_levels
 
     learner = hmaac.make_learner(hmaac.Config(hidden=(8,)), env)
-    params = learner.policy_params(jax.jit(learner.init)(jax.random.key(0)))
+    runner = jax.jit(learner.init)(jax.random.key(0))
+    params = learner.policy_params(runner)
     key = jax.random.key(1)
     state = env.reset(key)
     fixed = hmaac_levels.FixedAssignment(learner)
     actions, _ = fixed.act(params, fixed.policy_init(params, state, key), state, key, True)
     want, _ = learner._low_act(params.low_actor, state, jnp.arange(2, dtype=jnp.int32), key, True)
     np.testing.assert_array_equal(actions, want)  # robot i is sent to landmark i
-    out = jax.jit(lambda k: hmaac_levels.levels(learner, params, env, k, 4))(key)
+    out = jax.jit(lambda k: hmaac_levels.levels(learner, runner, env, k, 4))(key)
     assert np.isfinite(out["learned"]) and np.isfinite(out["fixed"])
-    assert 1.0 <= float(out["spread"]) <= 2.0
+    assert 1.0 <= float(out["spread"]) <= 2.0 and 0.0 <= float(out["follows_q"]) <= 1.0
+    assert float(out["q_range"]) >= 0.0
