@@ -70,6 +70,12 @@ class Config:
     steps against 40's 0.73 (0.70) (experiments/LEARNING.md)."""
     high_level_period: int = 10
     """c: the high level re-assigns an agent's sub-task after this many steps."""
+    high_own_view: bool = False
+    """Give the high level each agent's own view of every sub-task as well (`env.subtask_obs`
+    of each: on navigation, every landmark in the robot's body frame), so the agents' rows
+    of its actor and critic differ by more than the id. Off: the global state and the id.
+    An option under test: on navigation-6 the default's six rows share one mode
+    (experiments/LEARNING.md, `experiments/hmaac_levels.py`)."""
     smdp: bool = False
     """SMDP variant: an agent also hands control back to the high level once `env.subtask_done` holds."""
     lr: float = 1e-4
@@ -170,11 +176,11 @@ def maddpg_target(reward, terminated, next_q, gamma):
 
 
 class HighTransition(NamedTuple):
-    state: jax.Array  # [G] global state when the sub-tasks were picked
+    state: jax.Array  # [G] global state when the sub-tasks were picked (`_high_state`: + views)
     subtask: jax.Array  # [A] int32 joint sub-task assignment in force
     reward: jax.Array  # [] sum_j gamma**j R_{t+j} of the team reward (mean over agents)
     discount: jax.Array  # [] gamma**k, k the decision's length
-    next_state: jax.Array  # [G] global state at the next decision (pre-reset at an episode end)
+    next_state: jax.Array  # [G] the same at the next decision (pre-reset at an episode end)
     terminated: jax.Array  # [] float: the episode ended (no bootstrap)
     next_due: jax.Array  # [A] bool: agents that pick a new sub-task at next_state
 
@@ -200,7 +206,7 @@ class HighCarry(NamedTuple):
     """Per-env book-keeping of the decision in progress (leading [num_envs] axis)."""
 
     policy: PolicyCarry
-    start_state: jax.Array  # [G] global state at the decision
+    start_state: jax.Array  # [G] the high level's state at the decision (`_high_state`)
     reward: jax.Array  # [] discounted team reward so far
     discount: jax.Array  # [] gamma**steps so far
 
@@ -265,6 +271,7 @@ class HMaAC:
         self.steps_per_iteration = config.num_envs * config.rollout_steps
         self.n, self.s, self.u = env.num_agents, env.num_subtasks, env.action_size
         self.ids = jnp.eye(self.n)
+        self.g = env.global_state_size
         self.target_entropy = config.target_entropy_scale * jnp.log(self.s)
         self.high_actor = MLP(config.hidden, self.s)
         self.high_critic = MLP(config.hidden, self.s)
@@ -273,18 +280,31 @@ class HMaAC:
         self.tx = optax.chain(optax.clip_by_global_norm(config.max_grad_norm), optax.adam(config.lr))
 
     # -- network inputs (one env; vmap over a batch) ------------------------
-    def _high_actor_in(self, gstate):
-        """[A, G + A]: global state and agent id."""
-        return jnp.concatenate([jnp.broadcast_to(gstate, (self.n, gstate.shape[-1])), self.ids], -1)
+    def _high_state(self, env_state):
+        """What the high level sees of one env: the global state [G], followed with
+        `high_own_view` by each agent's view of every sub-task, flattened [A S K]."""
+        gstate = self.env.global_state(env_state)
+        if not self.config.high_own_view:
+            return gstate
+        views = jax.vmap(lambda k: self.env.subtask_obs(env_state, jnp.full(self.n, k, jnp.int32)))(jnp.arange(self.s))
+        return jnp.concatenate([gstate, jnp.swapaxes(views, 0, 1).reshape(-1)])
+
+    def _high_actor_in(self, hstate):
+        """[A, G + A] (global state and agent id); with `high_own_view` [A, G + S K + A],
+        agent i's row holding its own view of the sub-tasks."""
+        g = jnp.broadcast_to(hstate[: self.g], (self.n, self.g))
+        if not self.config.high_own_view:
+            return jnp.concatenate([g, self.ids], -1)
+        return jnp.concatenate([g, hstate[self.g :].reshape(self.n, -1), self.ids], -1)
 
     # The high-level critics are factored per agent, COMA-style: Q(s, i, m_-i) has S outputs, the
     # team's value with agent i's sub-task varied and the others' fixed. A joint critic over all
     # S**N assignments would make eq. 5's exact expectation cost S**N (46656 for navigation-6);
     # factored, it is exact over each agent's own sub-task at N S outputs.
-    def _high_critic_in(self, gstate, subtask):
+    def _high_critic_in(self, hstate, subtask):
         """[A, G + A + A S]: agent i's row holds the others' sub-tasks (own row of the joint one-hot zeroed)."""
         joint = jax.nn.one_hot(subtask, self.s) * (1.0 - self.ids)[:, :, None]  # [A(i), A(k), S]
-        return jnp.concatenate([self._high_actor_in(gstate), joint.reshape(self.n, -1)], -1)
+        return jnp.concatenate([self._high_actor_in(hstate), joint.reshape(self.n, -1)], -1)
 
     def _low_actor_in(self, obs, goal):
         return jnp.concatenate([obs, goal, self.ids], -1)
@@ -308,7 +328,7 @@ class HMaAC:
         return due
 
     def _decide(self, high_actor, env_state, carry: PolicyCarry, key, greedy):
-        logits = self.high_actor.apply(high_actor, self._high_actor_in(self.env.global_state(env_state)))
+        logits = self.high_actor.apply(high_actor, self._high_actor_in(self._high_state(env_state)))
         pick = jnp.where(greedy, logits.argmax(-1), jax.random.categorical(key, logits)).astype(jnp.int32)
         due = self._due(env_state, carry)
         return PolicyCarry(jnp.where(due, pick, carry.subtask), jnp.where(due, 0, carry.age)), due
@@ -345,12 +365,12 @@ class HMaAC:
         k_env, k_ha, k_hc, k_la, k_lc, key = jax.random.split(key, 6)
         env_state = self.benv.reset(k_env)
         one = jax.tree.map(lambda x: x[0], env_state)
-        gstate = env.global_state(one)
+        gstate, hstate = env.global_state(one), self._high_state(one)
         sub0 = jnp.zeros(self.n, jnp.int32)
         goal = env.subtask_obs(one, sub0)
-        high_actor = self.high_actor.init(k_ha, self._high_actor_in(gstate))
+        high_actor = self.high_actor.init(k_ha, self._high_actor_in(hstate))
         high_critic = jax.vmap(self.high_critic.init, in_axes=(0, None))(
-            jax.random.split(k_hc, 2), self._high_critic_in(gstate, sub0)
+            jax.random.split(k_hc, 2), self._high_critic_in(hstate, sub0)
         )
         low_actor = self.low_actor.init(k_la, self._low_actor_in(one.obs, goal))
         low_critic = self.low_critic.init(k_lc, self._low_critic_in(gstate, goal, sub0))
@@ -372,11 +392,11 @@ class HMaAC:
             low_critic=self.tx.init(low_critic),
         )
         f = jnp.zeros((), jnp.float32)
-        high_example = HighTransition(gstate, sub0, f, f, gstate, f, jnp.zeros(self.n, bool))
+        high_example = HighTransition(hstate, sub0, f, f, hstate, f, jnp.zeros(self.n, bool))
         low_example = LowTransition(gstate, one.obs, goal, sub0, jnp.zeros(self.n), gstate, one.obs, goal, f)
         e = cfg.num_envs
         policy = PolicyCarry(jnp.zeros((e, self.n), jnp.int32), jnp.full((e, self.n), cfg.high_level_period, jnp.int32))
-        high = HighCarry(policy, jax.vmap(env.global_state)(env_state), jnp.zeros(e), jnp.ones(e))
+        high = HighCarry(policy, jax.vmap(self._high_state)(env_state), jnp.zeros(e), jnp.ones(e))
         return Runner(
             env_state=env_state,
             high=high,
@@ -394,11 +414,12 @@ class HMaAC:
         k_h, k_l = jax.random.split(key)
         e = cfg.num_envs
         gstate = jax.vmap(env.global_state)(env_state)
+        hstate = jax.vmap(self._high_state)(env_state) if cfg.high_own_view else gstate
         policy, due = jax.vmap(self._decide, in_axes=(None, 0, 0, 0, None))(
             params.high_actor, env_state, high.policy, jax.random.split(k_h, e), False
         )
         decide = due.any(-1)
-        start_state = jnp.where(decide[:, None], gstate, high.start_state)
+        start_state = jnp.where(decide[:, None], hstate, high.start_state)
         ret = jnp.where(decide, 0.0, high.reward)
         disc = jnp.where(decide, 1.0, high.discount)
         actions, goal = jax.vmap(self._low_act, in_axes=(None, 0, 0, 0, None))(
@@ -413,7 +434,8 @@ class HMaAC:
         policy = policy._replace(age=policy.age + 1)
         # The decision closes when the episode ends or some agent's sub-task ends at the next state.
         next_due = jax.vmap(self._due)(final, policy) | next_state.done[:, None]
-        high_tr = HighTransition(start_state, policy.subtask, ret, disc, final_gstate, terminated, next_due)
+        final_hstate = jax.vmap(self._high_state)(final) if cfg.high_own_view else final_gstate
+        high_tr = HighTransition(start_state, policy.subtask, ret, disc, final_hstate, terminated, next_due)
         low_tr = LowTransition(
             state=gstate,
             obs=env_state.obs,

@@ -66,9 +66,9 @@ def high_level_on_resets(learner, runner, env, key: jax.Array, states: int) -> d
     params = runner.params
 
     def one(k):
-        gstate = env.global_state(env.reset(k))
-        pick = learner.high_actor.apply(params.high_actor, learner._high_actor_in(gstate)).argmax(-1)
-        q = learner._twin(params.high_critic, learner._high_critic_in(gstate, pick)).min(0)  # [A, S]
+        hstate = learner._high_state(env.reset(k))
+        pick = learner.high_actor.apply(params.high_actor, learner._high_actor_in(hstate)).argmax(-1)
+        q = learner._twin(params.high_critic, learner._high_critic_in(hstate, pick)).min(0)  # [A, S]
         return {
             "spread": (jax.nn.one_hot(pick, learner.s).sum(0) > 0).sum().astype(jnp.float32),
             "q_range": (q.max(-1) - q.min(-1)).mean(),

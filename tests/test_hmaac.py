@@ -275,3 +275,25 @@ def test_levels_probe_fixes_the_assignment_and_counts_its_spread(env):
     assert np.isfinite(out["learned"]) and np.isfinite(out["fixed"])
     assert 1.0 <= float(out["spread"]) <= 2.0 and 0.0 <= float(out["follows_q"]) <= 1.0
     assert float(out["q_range"]) >= 0.0
+
+
+def test_own_view_gives_each_agent_its_row_of_the_subtasks(env):
+    learner = hmaac.make_learner(hmaac.Config(high_own_view=True, hidden=(8,)), env)
+    state = env.reset(jax.random.key(2))
+    rows = learner._high_actor_in(learner._high_state(state))  # [A, G + S K + A]
+    g, s, k = env.global_state_size, env.num_subtasks, 2
+    assert rows.shape == (2, g + s * k + 2)
+    for landmark in range(s):  # agent i's block: every landmark in its own body frame
+        want = env.subtask_obs(state, jnp.full(2, landmark, jnp.int32))  # [A, K]
+        np.testing.assert_allclose(rows[:, g + landmark * k : g + (landmark + 1) * k], want)
+    np.testing.assert_array_equal(rows[0, :g], rows[1, :g])
+    assert not np.allclose(rows[0, g : g + s * k], rows[1, g : g + s * k])
+    cfg = dataclasses.replace(
+        learner.config, num_envs=2, rollout_steps=5, batch_size=8, buffer_size=64, updates_per_iteration=1
+    )
+    learner = hmaac.make_learner(dataclasses.replace(cfg, high_updates_per_iteration=1, high_level_period=2), env)
+    runner = jax.jit(learner.init)(jax.random.key(0))
+    iterate = jax.jit(learner.iterate)
+    for _ in range(3):
+        runner, metrics = iterate(runner)
+    assert int(runner.high_buffer.size) >= 8 and np.isfinite(float(metrics["train/high_critic_loss"]))
