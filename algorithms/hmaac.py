@@ -302,7 +302,8 @@ class HMaAC:
     # S**N assignments would make eq. 5's exact expectation cost S**N (46656 for navigation-6);
     # factored, it is exact over each agent's own sub-task at N S outputs.
     def _high_critic_in(self, hstate, subtask):
-        """[A, G + A + A S]: agent i's row holds the others' sub-tasks (own row of the joint one-hot zeroed)."""
+        """`_high_actor_in`'s rows followed by [A S]: agent i's row holds the others' sub-tasks
+        (own row of the joint one-hot zeroed)."""
         joint = jax.nn.one_hot(subtask, self.s) * (1.0 - self.ids)[:, :, None]  # [A(i), A(k), S]
         return jnp.concatenate([self._high_actor_in(hstate), joint.reshape(self.n, -1)], -1)
 
