@@ -328,8 +328,9 @@ class HMaAC:
             due = due | ((carry.age > 0) & self.env.subtask_done(env_state, carry.subtask))
         return due
 
-    def _decide(self, high_actor, env_state, carry: PolicyCarry, key, greedy):
-        logits = self.high_actor.apply(high_actor, self._high_actor_in(self._high_state(env_state)))
+    def _decide(self, high_actor, hstate, env_state, carry: PolicyCarry, key, greedy):
+        """`hstate`: `_high_state(env_state)`, which the caller has already computed."""
+        logits = self.high_actor.apply(high_actor, self._high_actor_in(hstate))
         pick = jnp.where(greedy, logits.argmax(-1), jax.random.categorical(key, logits)).astype(jnp.int32)
         due = self._due(env_state, carry)
         return PolicyCarry(jnp.where(due, pick, carry.subtask), jnp.where(due, 0, carry.age)), due
@@ -356,7 +357,7 @@ class HMaAC:
 
     def act(self, params: PolicyParams, carry: PolicyCarry, env_state, key, greedy):
         k_h, k_l = jax.random.split(key)
-        carry, _ = self._decide(params.high_actor, env_state, carry, k_h, greedy)
+        carry, _ = self._decide(params.high_actor, self._high_state(env_state), env_state, carry, k_h, greedy)
         actions, _ = self._low_act(params.low_actor, env_state, carry.subtask, k_l, greedy)
         return actions, carry._replace(age=carry.age + 1)
 
@@ -416,8 +417,8 @@ class HMaAC:
         e = cfg.num_envs
         gstate = jax.vmap(env.global_state)(env_state)
         hstate = jax.vmap(self._high_state)(env_state) if cfg.high_own_view else gstate
-        policy, due = jax.vmap(self._decide, in_axes=(None, 0, 0, 0, None))(
-            params.high_actor, env_state, high.policy, jax.random.split(k_h, e), False
+        policy, due = jax.vmap(self._decide, in_axes=(None, 0, 0, 0, 0, None))(
+            params.high_actor, hstate, env_state, high.policy, jax.random.split(k_h, e), False
         )
         decide = due.any(-1)
         start_state = jnp.where(decide[:, None], hstate, high.start_state)

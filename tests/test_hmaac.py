@@ -288,10 +288,16 @@ def test_own_view_gives_each_agent_its_row_of_the_subtasks(env):
         np.testing.assert_allclose(rows[:, g + landmark * k : g + (landmark + 1) * k], want)
     np.testing.assert_array_equal(rows[0, :g], rows[1, :g])
     assert not np.allclose(rows[0, g : g + s * k], rows[1, g : g + s * k])
-    cfg = dataclasses.replace(
-        learner.config, num_envs=2, rollout_steps=5, batch_size=8, buffer_size=64, updates_per_iteration=1
+    small = dict(
+        num_envs=2,
+        rollout_steps=5,
+        batch_size=8,
+        buffer_size=64,
+        high_level_period=2,
+        updates_per_iteration=1,
+        high_updates_per_iteration=1,
     )
-    learner = hmaac.make_learner(dataclasses.replace(cfg, high_updates_per_iteration=1, high_level_period=2), env)
+    learner = hmaac.make_learner(dataclasses.replace(learner.config, **small), env)
     runner = jax.jit(learner.init)(jax.random.key(0))
     iterate = jax.jit(learner.iterate)
     for _ in range(3):
