@@ -76,6 +76,13 @@ class Config:
     of its actor and critic differ by more than the id. Off: the global state and the id.
     An option under test: on navigation-6 the default's six rows share one mode
     (experiments/LEARNING.md, `experiments/hmaac_levels.py`)."""
+    high_conflict_penalty: float = 0.0
+    """The high level's judgement of its own assignment (the seed's section 2.2.2, item 3: its
+    reward says whether each sub-task selection was appropriate): on every step, an agent whose
+    sub-task another agent also holds has this subtracted from its high-level reward, which is
+    then per agent (the team reward plus its own penalty). 0: the team reward alone, every agent
+    the same. An option under test (experiments/LEARNING.md): on navigation-6 the default's
+    high level sends every robot to one landmark."""
     smdp: bool = False
     """SMDP variant: an agent also hands control back to the high level once `env.subtask_done` holds."""
     lr: float = 1e-4
@@ -114,7 +121,8 @@ class Config:
 def soft_target(reward, discount, terminated, next_log_probs, next_q1, next_q2, alpha, next_due, next_subtask):
     """Twin-critic soft TD target of the high level (seed eq. 5), [B, A].
 
-    reward [B] (discounted sum of team reward over the decision), discount [B]
+    reward [B] (discounted sum of team reward over the decision) or [B, A] (per agent,
+    with `high_conflict_penalty`), discount [B]
     (gamma**k), terminated [B]; at s': next_log_probs [B, A, S] of each agent's
     sub-task, target critics next_q1/next_q2 [B, A, S] (agent i's row: the
     value of each sub-task for i, others fixed at next_subtask), next_due
@@ -132,7 +140,8 @@ def soft_target(reward, discount, terminated, next_log_probs, next_q1, next_q2, 
     own = jnp.where(next_due, (probs * q).sum(-1), held_q)
     entropy = -(probs * next_log_probs).sum(-1)
     v = own + alpha * (entropy * next_due).sum(-1, keepdims=True)
-    return reward[:, None] + (discount * (1.0 - terminated))[:, None] * v
+    reward = reward if reward.ndim == 2 else reward[:, None]
+    return reward + (discount * (1.0 - terminated))[:, None] * v
 
 
 def twin_critic_loss(q1, q2, target):
@@ -172,13 +181,19 @@ def maddpg_target(reward, terminated, next_q, gamma):
     return reward + gamma * (1.0 - terminated)[:, None] * next_q
 
 
+def shared_subtask(subtask):
+    """[..., A] float: 1 where another agent holds the same sub-task, of subtask [..., A] int."""
+    same = subtask[..., :, None] == subtask[..., None, :]
+    return (same.sum(-1) > 1).astype(jnp.float32)
+
+
 # -- carries ---------------------------------------------------------------
 
 
 class HighTransition(NamedTuple):
     state: jax.Array  # [G] global state when the sub-tasks were picked (`_high_state`: + views)
     subtask: jax.Array  # [A] int32 joint sub-task assignment in force
-    reward: jax.Array  # [] sum_j gamma**j R_{t+j} of the team reward (mean over agents)
+    reward: jax.Array  # [] sum_j gamma**j R_{t+j} of the team reward (mean over agents); [A] with the penalty
     discount: jax.Array  # [] gamma**k, k the decision's length
     next_state: jax.Array  # [G] the same at the next decision (pre-reset at an episode end)
     terminated: jax.Array  # [] float: the episode ended (no bootstrap)
@@ -207,7 +222,7 @@ class HighCarry(NamedTuple):
 
     policy: PolicyCarry
     start_state: jax.Array  # [G] the high level's state at the decision (`_high_state`)
-    reward: jax.Array  # [] discounted team reward so far
+    reward: jax.Array  # [] discounted team reward so far ([A] with `high_conflict_penalty`)
     discount: jax.Array  # [] gamma**steps so far
 
 
@@ -278,6 +293,7 @@ class HMaAC:
         self.low_actor = MLP(config.hidden, self.u)
         self.low_critic = MLP(config.hidden, self.u)
         self.tx = optax.chain(optax.clip_by_global_norm(config.max_grad_norm), optax.adam(config.lr))
+        self._high_reward_shape = (self.n,) if config.high_conflict_penalty else ()
 
     # -- network inputs (one env; vmap over a batch) ------------------------
     def _high_state(self, env_state):
@@ -394,11 +410,14 @@ class HMaAC:
             low_critic=self.tx.init(low_critic),
         )
         f = jnp.zeros((), jnp.float32)
-        high_example = HighTransition(hstate, sub0, f, f, hstate, f, jnp.zeros(self.n, bool))
+        r0 = jnp.zeros(self._high_reward_shape, jnp.float32)
+        high_example = HighTransition(hstate, sub0, r0, f, hstate, f, jnp.zeros(self.n, bool))
         low_example = LowTransition(gstate, one.obs, goal, sub0, jnp.zeros(self.n), gstate, one.obs, goal, f)
         e = cfg.num_envs
         policy = PolicyCarry(jnp.zeros((e, self.n), jnp.int32), jnp.full((e, self.n), cfg.high_level_period, jnp.int32))
-        high = HighCarry(policy, jax.vmap(self._high_state)(env_state), jnp.zeros(e), jnp.ones(e))
+        high = HighCarry(
+            policy, jax.vmap(self._high_state)(env_state), jnp.zeros((e,) + self._high_reward_shape), jnp.ones(e)
+        )
         return Runner(
             env_state=env_state,
             high=high,
@@ -422,7 +441,8 @@ class HMaAC:
         )
         decide = due.any(-1)
         start_state = jnp.where(decide[:, None], hstate, high.start_state)
-        ret = jnp.where(decide, 0.0, high.reward)
+        per_agent = (slice(None),) + (None,) * len(self._high_reward_shape)  # [E] -> [E] or [E, 1]
+        ret = jnp.where(decide[per_agent], 0.0, high.reward)
         disc = jnp.where(decide, 1.0, high.discount)
         actions, goal = jax.vmap(self._low_act, in_axes=(None, 0, 0, 0, None))(
             params.low_actor, env_state, policy.subtask, jax.random.split(k_l, e), False
@@ -431,7 +451,10 @@ class HMaAC:
         final = wrappers.final_state(next_state)
         final_gstate = next_state.info["final_global_state"]
         terminated = next_state.terminated.astype(jnp.float32)
-        ret = ret + disc * next_state.reward.mean(-1)
+        step_reward = next_state.reward.mean(-1)
+        if cfg.high_conflict_penalty:
+            step_reward = step_reward[:, None] - cfg.high_conflict_penalty * shared_subtask(policy.subtask)
+        ret = ret + disc[per_agent] * step_reward
         disc = disc * cfg.gamma
         policy = policy._replace(age=policy.age + 1)
         # The decision closes when the episode ends or some agent's sub-task ends at the next state.
@@ -654,6 +677,7 @@ def make_learner(config: Config, env) -> HMaAC:
     _check(0 <= c.low_epsilon <= 1, f"low_epsilon must be in [0, 1], got {c.low_epsilon}")
     _check(c.low_entropy_coef >= 0, f"low_entropy_coef must be >= 0, got {c.low_entropy_coef}")
     _check(c.max_grad_norm > 0, f"max_grad_norm must be > 0, got {c.max_grad_norm}")
+    _check(c.high_conflict_penalty >= 0, f"high_conflict_penalty must be >= 0, got {c.high_conflict_penalty}")
     _check(len(c.hidden) >= 1 and all(h >= 1 for h in c.hidden), f"hidden must be positive widths, got {c.hidden}")
     missing = [a for a in ("num_subtasks", "subtask_obs", "intrinsic_reward", "subtask_done") if not hasattr(env, a)]
     _check(not missing, f"env: HMaAC needs the sub-task API; {type(env).__name__} lacks {missing}")
@@ -670,5 +694,6 @@ __all__ = [
     "high_actor_loss",
     "alpha_loss",
     "maddpg_target",
+    "shared_subtask",
     "expected_pg_loss",
 ]

@@ -303,3 +303,48 @@ def test_own_view_gives_each_agent_its_row_of_the_subtasks(env):
     for _ in range(3):
         runner, metrics = iterate(runner)
     assert int(runner.high_buffer.size) >= 8 and np.isfinite(float(metrics["train/high_critic_loss"]))
+
+
+def test_soft_target_takes_a_per_agent_reward():
+    log_probs, q1, q2 = _two_agents()
+    args = (
+        jnp.array([0.5]),
+        jnp.array([0.0]),
+        log_probs,
+        q1,
+        q2,
+        0.0,
+        jnp.array([[True, True]]),
+        jnp.zeros((1, 2), int),
+    )
+    team = hmaac.soft_target(jnp.array([1.0]), *args)
+    per_agent = hmaac.soft_target(jnp.array([[1.0, -2.0]]), *args)
+    np.testing.assert_allclose(per_agent, team + jnp.array([[0.0, -3.0]]), atol=1e-6)
+
+
+def test_shared_subtask():
+    got = hmaac.shared_subtask(jnp.array([[2, 0, 2], [0, 1, 2], [1, 1, 1]]))
+    np.testing.assert_array_equal(got, [[1, 0, 1], [0, 0, 0], [1, 1, 1]])
+
+
+def test_conflict_penalty_is_charged_to_each_agent_that_shares_its_subtask(env):
+    """One iteration from the same key, penalty 0 and 1: the decisions are the same, and each
+    agent's high-level reward differs by the discounted count of the steps it shared its landmark."""
+    small = dict(num_envs=8, rollout_steps=6, batch_size=8, buffer_size=64, high_level_period=3, hidden=(8,))
+    bufs = []
+    for penalty in (0.0, 1.0):
+        learner = hmaac.make_learner(hmaac.Config(high_conflict_penalty=penalty, **small), env)
+        runner, _ = jax.jit(learner.iterate)(jax.jit(learner.init)(jax.random.key(3)))
+        bufs.append(runner.high_buffer)
+    team, own = bufs
+    n = int(team.size)
+    assert n == int(own.size) >= 8 and team.data.reward.shape == (64,) and own.data.reward.shape == (64, 2)
+    np.testing.assert_array_equal(team.data.subtask[:n], own.data.subtask[:n])
+    sub = np.asarray(own.data.subtask[:n])
+    shared = (sub[:, 0] == sub[:, 1])[:, None].astype(np.float32)  # [n, 1]: both agents or neither
+    steps = (1.0 - np.asarray(own.data.discount[:n])) / (1.0 - 0.95)  # sum_j gamma**j over the decision
+    want = np.asarray(team.data.reward[:n])[:, None] - shared * steps[:, None]
+    np.testing.assert_allclose(np.asarray(own.data.reward[:n]), np.broadcast_to(want, (n, 2)), rtol=1e-5, atol=1e-5)
+    assert 0 < shared.sum() < n  # both cases occur
+    with pytest.raises(ValueError, match="high_conflict_penalty"):
+        hmaac.make_learner(hmaac.Config(high_conflict_penalty=-1.0), env)
