@@ -75,14 +75,17 @@ class Config:
     of each: on navigation, every landmark in the robot's body frame), so the agents' rows
     of its actor and critic differ by more than the id. Off: the global state and the id.
     An option under test: on navigation-6 the default's six rows share one mode
-    (experiments/LEARNING.md, `experiments/hmaac_levels.py`)."""
+    (experiments/LEARNING.md, `experiments/hmaac_levels.py`). On navigation-2-v1 at 200k env
+    steps it scores 0.857 and 0.837 on the learning test's two seed sets, the default 0.759
+    and 0.747 (LEARNING.md, "The test's own measure"); coverage is not measured yet."""
     high_conflict_penalty: float = 0.0
     """The high level's judgement of its own assignment (the seed's section 2.2.2, item 3: its
     reward says whether each sub-task selection was appropriate): on every step, an agent whose
     sub-task another agent also holds has this subtracted from its high-level reward, which is
     then per agent (the team reward plus its own penalty). 0: the team reward alone, every agent
     the same. An option under test (experiments/LEARNING.md): on navigation-6 the default's
-    high level sends every robot to one landmark."""
+    high level sends every robot to one landmark; with 1, at 100k env steps, it hands the six
+    robots 5.97 distinct landmarks on average and the greedy hierarchy scores 0.18 (0.02 off)."""
     smdp: bool = False
     """SMDP variant: an agent also hands control back to the high level once `env.subtask_done` holds."""
     lr: float = 1e-4

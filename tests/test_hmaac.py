@@ -239,7 +239,9 @@ def test_learns_navigation_2(tmp_path, seeds):
     episodes against random (0) and the scripted controller (1). Pass: mean
     >= 0.7 and every seed >= 0.4. Measured (2026-12-14 15:20-15:48 UTC, load
     1.6-4): seeds 0-4 mean 0.745, worst 0.700 (train.py 801 s); second seeds
-    mean 0.768, worst 0.698 (1442 s for both)."""
+    mean 0.768, worst 0.698 (1442 s for both). On 2026-12-18 (a new machine, mujoco
+    4.1.0, load 3.7-5.7): seeds 0-4 0.759, worst 0.735 (1488 s); second seeds 0.747,
+    worst 0.668 (1771 s)."""
     out = learning.train_and_score("hmaac", hmaac.Config(), "navigation-2", 200_000, seeds, tmp_path)
     assert out["normalised_score"].mean() >= 0.7, out
     assert out["normalised_score"].min() >= 0.4, out
