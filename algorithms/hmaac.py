@@ -86,6 +86,11 @@ class Config:
     the same. An option under test (experiments/LEARNING.md): on navigation-6 the default's
     high level sends every robot to one landmark; with 1, at 100k env steps, it hands the six
     robots 5.97 distinct landmarks on average and the greedy hierarchy scores 0.18 (0.02 off)."""
+    low_critic_local: bool = False
+    """Ablation of the low level's centralised critic (seed eqs. 3-4): agent i's critic sees only
+    its own observation, goal and id, Q_i(o_i, g_i, a_i), as an independent learner's would. Its
+    reward (`env.intrinsic_reward`) is agent i's own progress and proximity. Off: MADDPG's
+    Q_i(s, g_i, a_1..a_N). Under test on navigation-6 (experiments/LEARNING.md)."""
     smdp: bool = False
     """SMDP variant: an agent also hands control back to the high level once `env.subtask_done` holds."""
     lr: float = 1e-4
@@ -329,9 +334,12 @@ class HMaAC:
     def _low_actor_in(self, obs, goal):
         return jnp.concatenate([obs, goal, self.ids], -1)
 
-    def _low_critic_in(self, gstate, goal, action):
+    def _low_critic_in(self, gstate, obs, goal, action):
         """[A, G + K + A + A U]: agent i's row holds its goal and the others' actions (own row zeroed);
-        the critic's U outputs are Q_i(s, a_1..a_N) for each of agent i's own actions."""
+        the critic's U outputs are Q_i(s, a_1..a_N) for each of agent i's own actions. With
+        `low_critic_local`, `_low_actor_in`'s rows [A, O + K + A]: Q_i(o_i, g_i, a_i)."""
+        if self.config.low_critic_local:
+            return self._low_actor_in(obs, goal)
         g = jnp.broadcast_to(gstate, (self.n, gstate.shape[-1]))
         joint = jax.nn.one_hot(action, self.u) * (1.0 - self.ids)[:, :, None]  # [A(i), A(k), U]
         return jnp.concatenate([g, goal, self.ids, joint.reshape(self.n, -1)], -1)
@@ -394,7 +402,7 @@ class HMaAC:
             jax.random.split(k_hc, 2), self._high_critic_in(hstate, sub0)
         )
         low_actor = self.low_actor.init(k_la, self._low_actor_in(one.obs, goal))
-        low_critic = self.low_critic.init(k_lc, self._low_critic_in(gstate, goal, sub0))
+        low_critic = self.low_critic.init(k_lc, self._low_critic_in(gstate, one.obs, goal, sub0))
         params = Params(
             high_actor=high_actor,
             high_critic=high_critic,
@@ -552,8 +560,8 @@ class HMaAC:
     def _low_update(self, params: Params, opt: OptStates, batch: LowTransition):
         cfg = self.config
 
-        def q_all(p, gstate, goal, action):  # [B, A, U]: Q_i for each own action, the others' fixed
-            return self.low_critic.apply(p, jax.vmap(self._low_critic_in)(gstate, goal, action))
+        def q_all(p, gstate, obs, goal, action):  # [B, A, U]: Q_i for each own action, the others' fixed
+            return self.low_critic.apply(p, jax.vmap(self._low_critic_in)(gstate, obs, goal, action))
 
         def taken(q, action):
             return jnp.take_along_axis(q, action[..., None], axis=-1)[..., 0]
@@ -563,11 +571,13 @@ class HMaAC:
             params.low_actor_target, jax.vmap(self._low_actor_in)(batch.next_obs, batch.next_goal)
         )
         next_action = next_logits.argmax(-1)
-        next_q = taken(q_all(params.low_critic_target, batch.next_state, batch.next_goal, next_action), next_action)
+        next_q = taken(
+            q_all(params.low_critic_target, batch.next_state, batch.next_obs, batch.next_goal, next_action), next_action
+        )
         y = jax.lax.stop_gradient(maddpg_target(batch.reward, batch.terminated, next_q, cfg.gamma))
 
         def critic_loss(p):  # eq. 4
-            return ((y - taken(q_all(p, batch.state, batch.goal, batch.action), batch.action)) ** 2).mean()
+            return ((y - taken(q_all(p, batch.state, batch.obs, batch.goal, batch.action), batch.action)) ** 2).mean()
 
         c_loss, c_grad = jax.value_and_grad(critic_loss)(params.low_critic)
         upd, opt_c = self.tx.update(c_grad, opt.low_critic, params.low_critic)
@@ -576,7 +586,7 @@ class HMaAC:
         # Actor step: with the others' actions from the buffer (MADDPG), the critic gives agent i's
         # value of each of its 5 actions, so the expectation under its softmax is exact (an expected
         # policy gradient, Ciosek & Whiteson 2018) instead of a biased, noisy Gumbel-softmax sample.
-        q_now = q_all(low_critic, batch.state, batch.goal, batch.action)
+        q_now = q_all(low_critic, batch.state, batch.obs, batch.goal, batch.action)
 
         def actor_loss(p):
             logits = self.low_actor.apply(p, jax.vmap(self._low_actor_in)(batch.obs, batch.goal))

@@ -350,3 +350,17 @@ def test_conflict_penalty_is_charged_to_each_agent_that_shares_its_subtask(env):
     assert 0 < shared.sum() < n  # both cases occur
     with pytest.raises(ValueError, match="high_conflict_penalty"):
         hmaac.make_learner(hmaac.Config(high_conflict_penalty=-1.0), env)
+
+
+def test_local_low_critic_sees_only_the_agents_own_row(env):
+    learner = hmaac.make_learner(hmaac.Config(low_critic_local=True, hidden=(8,)), env)
+    state = env.reset(jax.random.key(4))
+    sub = jnp.array([1, 0], jnp.int32)
+    goal = env.subtask_obs(state, sub)
+    rows = learner._low_critic_in(env.global_state(state), state.obs, goal, jnp.array([3, 1], jnp.int32))
+    np.testing.assert_array_equal(rows, learner._low_actor_in(state.obs, goal))  # no state, no actions
+    small = dict(num_envs=2, rollout_steps=5, batch_size=8, buffer_size=64, updates_per_iteration=1)
+    learner = hmaac.make_learner(dataclasses.replace(learner.config, **small), env)
+    runner, metrics = jax.jit(learner.iterate)(jax.jit(learner.init)(jax.random.key(0)))
+    runner, metrics = jax.jit(learner.iterate)(runner)
+    assert np.isfinite(float(metrics["train/low_critic_loss"]))
