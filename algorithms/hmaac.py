@@ -90,7 +90,9 @@ class Config:
     """Ablation of the low level's centralised critic (seed eqs. 3-4): agent i's critic sees only
     its own observation, goal and id, Q_i(o_i, g_i, a_i), as an independent learner's would. Its
     reward (`env.intrinsic_reward`) is agent i's own progress and proximity. Off: MADDPG's
-    Q_i(s, g_i, a_1..a_N). Under test on navigation-6 (experiments/LEARNING.md)."""
+    Q_i(s, g_i, a_1..a_N). Under test: on navigation-6 the centralised critic's intrinsic reward
+    stays at the random policy's level for 300k env steps; the local one's rises within 30k
+    (seeds 0 and 1, with the conflict penalty; experiments/LEARNING.md)."""
     smdp: bool = False
     """SMDP variant: an agent also hands control back to the high level once `env.subtask_done` holds."""
     lr: float = 1e-4
