@@ -84,6 +84,11 @@ def load(run_dir: str, backend: str = "saved", step: int | None = None):
     iteration = None if step is None else step // learner.steps_per_iteration
     try:
         runner, iteration = ckpt.restore(template, iteration)
+    except FileNotFoundError as e:
+        if iteration is None:
+            raise
+        kept = [i * learner.steps_per_iteration for i in sorted(ckpt.manager.all_steps())]
+        raise FileNotFoundError(f"step: no checkpoint at {step} env steps in {run_dir}; kept: {kept or 'none'}") from e
     finally:
         ckpt.close()
     return cfg, module, learner, env, runner, iteration

@@ -333,9 +333,14 @@ class Checkpointer:
         checkpoint of another runner structure is an error, not damage."""
         import sys
 
-        if iteration is not None:
-            return self._restore(template, iteration)
         steps = sorted(self.manager.all_steps(), reverse=True)
+        if iteration is not None:
+            if iteration not in steps:
+                raise FileNotFoundError(
+                    f"iteration: no checkpoint at iteration {iteration} under {self.directory}; "
+                    f"kept: {sorted(steps) or 'none'}"
+                )
+            return self._restore(template, iteration)
         if not steps:
             raise FileNotFoundError(f"no checkpoint under {self.directory}")
         damaged = []

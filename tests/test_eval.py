@@ -71,3 +71,6 @@ def test_trained_run_prints_its_normalised_score(tmp_path, capsys):
     expected = (out["return"][0].mean() - rnd) / (scr - rnd)
     np.testing.assert_allclose(out["normalised_score"], [expected], rtol=1e-4, atol=1e-4)
     assert f"normalised score: {out['normalised_score'][0]:.3f} (random {rnd:.2f}, scripted {scr:.2f}" in text
+    missing = run.learner.steps_per_iteration * 10**6  # a whole number of iterations, never saved
+    with pytest.raises(FileNotFoundError, match=f"step: no checkpoint at {missing} env steps .* kept: \\["):
+        eval_script.load(run.run_dir, step=missing)
