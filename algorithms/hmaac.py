@@ -85,7 +85,7 @@ class Config:
     then per agent (the team reward plus its own penalty). 0: the team reward alone, every agent
     the same. An option under test (experiments/LEARNING.md): on navigation-6 the default's
     high level sends every robot to one landmark; with 1, at 100k env steps, it hands the six
-    robots 5.97 distinct landmarks on average and the greedy hierarchy scores 0.18 (0.02 off)."""
+    robots 5.97 distinct landmarks on average and the greedy hierarchy scores 0.18 (0.02 without it)."""
     low_critic_local: bool = False
     """Ablation of the low level's centralised critic (seed eqs. 3-4): agent i's critic sees only
     its own observation, goal and id, Q_i(o_i, g_i, a_i), as an independent learner's would. Its
