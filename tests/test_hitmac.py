@@ -325,23 +325,23 @@ def test_trains_resumes_exactly_and_evaluates(whole, tmp_path, monkeypatch):
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(
-    strict=True,
-    raises=AssertionError,
-    reason="measured 2026-12-18: mean normalised score -0.005 (seeds 0-4), 0.105 (second set) at 180k: < 0.3",
-)
 @learning.BOTH_SEED_SETS
 def test_learns_coverage_2x5(tmp_path, seeds):
     """Each seed set (tests/learning.py) vmapped in one train.py run on coverage-2x5,
-    180k env steps per seed (1500 iterations x 6 envs x 20 steps), then the greedy
+    900k env steps per seed (7500 iterations x 6 envs x 20 steps), then the greedy
     hierarchy scored on 64 fresh episodes per seed against the uniform random policy (0)
-    and the scripted controller (1). Margin: mean normalised score >= 0.3. Its first run
-    (2026-12-14, load 6-11) gave 0.126 on seeds 0-4; with the executors at the reference's
-    update ratio (one step per env's rollout) 0.218, and 0.119 on the second set, each
-    scored on 16 episodes of the evaluation keys (experiments/LEARNING.md). Through
-    train.py and 64 fresh episodes (2026-12-18, mujoco 4.1.0, train.py 229 s and 185 s at
-    load 2-3): seeds 0-4 mean -0.005 (one seed at 0.30, the rest -0.16 to -0.03), second set
-    0.105 (one seed at 0.72, the rest -0.14 to 0.02). An expected failure until HiT-MAC
-    learns here; an unexpected pass fails the run."""
-    out = learning.train_and_score("hitmac", LEARN, "coverage-2x5", 180_000, seeds, tmp_path)
+    and the scripted controller (1). Margin: mean normalised score >= 0.3.
+
+    At the earlier budget, 180k, HiT-MAC sat at random level (2026-12-18: seeds 0-4 mean
+    -0.005, second set 0.105). Its curve on this test's measure, each budget a train.py run
+    resumed from the previous one (2026-12-18, load 4-8; experiments/LEARNING.md), mean
+    over seeds at 180k, 360k, 540k, 720k, 900k: seeds 0-4 -0.005, 0.099, 0.284, 0.272, 0.360
+    (worst -0.004: seed 3's greedy coordinator assigns no target); second set 0.105, 0.173,
+    0.193, 0.388, 0.554 (worst 0.316). 900k was the end of that run, fixed before it
+    started. Seeds 0-4 went on to 0.303, 0.381, 0.244 at 1.08M, 1.26M, 1.44M: the greedy
+    hierarchy swings by up to 0.5 per seed between budgets, so the margin over 0.3 on seeds
+    0-4 is thin. This test on seeds 0-4 (2026-12-18, train.py 1700 s at load 8-9) gave
+    the resumed run's figures to the last digit. About 20 minutes of train.py per seed
+    set on this machine alone."""
+    out = learning.train_and_score("hitmac", LEARN, "coverage-2x5", 900_000, seeds, tmp_path)
     assert out["normalised_score"].mean() >= 0.3, out
