@@ -85,14 +85,19 @@ class Config:
     then per agent (the team reward plus its own penalty). 0: the team reward alone, every agent
     the same. An option under test (experiments/LEARNING.md): on navigation-6 the default's
     high level sends every robot to one landmark; with 1, at 100k env steps, it hands the six
-    robots 5.97 distinct landmarks on average and the greedy hierarchy scores 0.18 (0.02 without it)."""
+    robots 5.97 distinct landmarks on average and the greedy hierarchy scores 0.18 (0.02 without it).
+    With 1 the learning tests' measure rises on both seed sets of navigation-2 (0.80 and 0.80,
+    against 0.76 and 0.75) and coverage-2x5 (0.68 and 0.69, against 0.66 and 0.66). Not the
+    default: on foraging a heavy item needs several robots, so sharing it is no conflict."""
     low_critic_local: bool = False
     """Ablation of the low level's centralised critic (seed eqs. 3-4): agent i's critic sees only
     its own observation, goal and id, Q_i(o_i, g_i, a_i), as an independent learner's would. Its
     reward (`env.intrinsic_reward`) is agent i's own progress and proximity. Off: MADDPG's
-    Q_i(s, g_i, a_1..a_N). Under test: on navigation-6 the centralised critic's intrinsic reward
-    stays at the random policy's level for 300k env steps; the local one's rises within 30k
-    (seeds 0 and 1, with the conflict penalty; experiments/LEARNING.md)."""
+    Q_i(s, g_i, a_1..a_N), the seed's. Under test: on navigation-6 the centralised critic's
+    intrinsic reward stays at the random policy's level for 300k env steps; the local one's
+    rises within 30k, and with the conflict penalty the greedy hierarchy is at about 0.43 after
+    100k (0.02 at the defaults). With the penalty it scores 0.84 on both navigation-2 seed sets
+    and 0.71 on coverage-2x5's first (experiments/LEARNING.md)."""
     smdp: bool = False
     """SMDP variant: an agent also hands control back to the high level once `env.subtask_done` holds."""
     lr: float = 1e-4
