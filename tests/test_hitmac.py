@@ -336,11 +336,12 @@ def test_learns_coverage_2x5(tmp_path, seeds):
     -0.005, second set 0.105). Its curve on this test's measure, each budget a train.py run
     resumed from the previous one (2026-12-18, load 4-8; experiments/LEARNING.md), mean
     over seeds at 180k, 360k, 540k, 720k, 900k: seeds 0-4 -0.005, 0.099, 0.284, 0.272, 0.360
-    (worst -0.004: seed 3's greedy coordinator assigns no target); second set 0.105, 0.173,
+    (worst -0.004: seed 3's greedy coordinator mostly assigns no target); second set 0.105, 0.173,
     0.193, 0.388, 0.554 (worst 0.316). 900k was the end of that run, fixed before it
     started. Seeds 0-4 went on to 0.303, 0.381, 0.244 at 1.08M, 1.26M, 1.44M: the greedy
     hierarchy swings by up to 0.5 per seed between budgets, so the margin over 0.3 on seeds
-    0-4 is thin. This test on seeds 0-4 (2026-12-18, train.py 1700 s at load 8-9) gave
+    0-4 is thin, and the greedy coordinator is still all or none at 900k: what passes is the
+    executors tracking every target. This test on seeds 0-4 (2026-12-18, train.py 1700 s at load 8-9) gave
     the resumed run's figures to the last digit. About 20 minutes of train.py per seed
     set on this machine alone."""
     out = learning.train_and_score("hitmac", LEARN, "coverage-2x5", 900_000, seeds, tmp_path)
