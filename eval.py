@@ -87,7 +87,7 @@ def load(run_dir: str, backend: str = "saved", step: int | None = None):
     except FileNotFoundError as e:
         if iteration is None:
             raise
-        kept = [i * learner.steps_per_iteration for i in sorted(ckpt.manager.all_steps())]
+        kept = [i * learner.steps_per_iteration for i in ckpt.iterations()]
         raise FileNotFoundError(f"step: no checkpoint at {step} env steps in {run_dir}; kept: {kept or 'none'}") from e
     finally:
         ckpt.close()

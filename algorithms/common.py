@@ -320,6 +320,10 @@ class Checkpointer:
         }
         self.manager.save(iteration, args=ocp.args.StandardSave(item))
 
+    def iterations(self) -> list[int]:
+        """The iterations of the checkpoints kept, oldest first."""
+        return sorted(self.manager.all_steps())
+
     def restore(self, template: Any, iteration: int | None = None) -> tuple[Any, int]:
         """`(runner, iteration)` from the checkpoint at `iteration`, or by
         default from the newest intact one. `template` is a runner or its
@@ -333,18 +337,17 @@ class Checkpointer:
         checkpoint of another runner structure is an error, not damage."""
         import sys
 
-        steps = sorted(self.manager.all_steps(), reverse=True)
+        kept = self.iterations()
         if iteration is not None:
-            if iteration not in steps:
+            if iteration not in kept:
                 raise FileNotFoundError(
-                    f"iteration: no checkpoint at iteration {iteration} under {self.directory}; "
-                    f"kept: {sorted(steps) or 'none'}"
+                    f"iteration: no checkpoint at iteration {iteration} under {self.directory}; kept: {kept or 'none'}"
                 )
             return self._restore(template, iteration)
-        if not steps:
+        if not kept:
             raise FileNotFoundError(f"no checkpoint under {self.directory}")
         damaged = []
-        for step in steps:
+        for step in reversed(kept):
             try:
                 return self._restore(template, step)
             except CheckpointMismatchError:
