@@ -6,6 +6,7 @@
 
 from __future__ import annotations
 
+import ast
 import importlib
 
 # name -> module under algorithms/
@@ -27,3 +28,19 @@ def get(name: str):
     if name not in ALGORITHMS:
         raise ValueError(f"unknown algo {name!r}: expected one of {sorted(ALGORITHMS)}")
     return importlib.import_module(f"algorithms.{ALGORITHMS[name]}")
+
+
+def parse_overrides(items) -> dict:
+    """Config overrides from `field=value` strings, as the scripts under benchmarks/ and
+    experiments/ take them: each value a Python literal (`10`, `1e-3`, `(64, 64)`, `True`),
+    else the bare string (`value_input=local`). Raises ValueError naming the bad item."""
+    out = {}
+    for item in items:
+        field, sep, raw = item.partition("=")
+        if not sep or not field:
+            raise ValueError(f"config override: expected field=value, got {item!r}")
+        try:
+            out[field] = ast.literal_eval(raw)
+        except (ValueError, SyntaxError):
+            out[field] = raw
+    return out

@@ -18,7 +18,6 @@ bare batched env's rate at the learner's batch, measured in the same run.
 
 from __future__ import annotations
 
-import ast
 import os
 import sys
 import time
@@ -49,17 +48,14 @@ class Args:
     seeds: tuple[int, ...] = field(default=(0, 1, 2, 3, 4))
     episodes: int = 32
     config: tuple[str, ...] = ()
-    """Config overrides `field=value` (Python literals) for every learner in `--algos`."""
+    """Config overrides `field=value` (Python literals, else strings) for every learner in `--algos`."""
 
 
 def overrides(items: tuple[str, ...]) -> dict:
-    out = {}
-    for kv in items:
-        k, sep, v = kv.partition("=")
-        if not sep or not k:
-            raise SystemExit(f"--config: expected field=value, got {kv!r}")
-        out[k] = ast.literal_eval(v)
-    return out
+    try:
+        return algorithms.parse_overrides(items)
+    except ValueError as e:
+        raise SystemExit(f"--config: {e}") from None
 
 
 def bare_rate(env, num_envs: int, seeds: int) -> float:

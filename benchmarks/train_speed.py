@@ -25,7 +25,6 @@ not registered are skipped with a note.
 
 from __future__ import annotations
 
-import ast
 import dataclasses
 import datetime
 import json
@@ -140,16 +139,12 @@ def measure(algo: str, task: str, a: Args) -> dict:
 
 
 def parse_overrides(overrides: tuple[str, ...]) -> dict:
-    out = {}
-    for kv in overrides:
-        k, sep, v = kv.partition("=")
-        if not sep:
-            raise SystemExit(f"error: overrides: expected field=value, got {kv!r}")
-        try:
-            out[k] = ast.literal_eval(v)
-        except (ValueError, SyntaxError):
-            out[k] = v  # a bare string, e.g. value_input=local
-    return out
+    import algorithms
+
+    try:
+        return algorithms.parse_overrides(overrides)
+    except ValueError as e:
+        raise SystemExit(f"error: overrides: {e}") from None
 
 
 def label(algo: str, a: Args) -> str:

@@ -9,14 +9,13 @@ fresh episodes, and the uniform random policy and the task's scripted
 controller play the same ones (`common.score_returns`): the line shows the
 greedy return summed over agents per seed, and the normalised score (0
 random, 1 scripted), its mean and its worst seed. `key=value` pairs override
-fields of the algorithm's Config (values are Python literals). The curves in
-experiments/LEARNING.md were made with it.
+fields of the algorithm's Config (values are Python literals, else strings).
+The curves in experiments/LEARNING.md were made with it.
 """
 
 from __future__ import annotations
 
 import argparse
-import ast
 import os
 import sys
 import time
@@ -41,12 +40,10 @@ def main(argv=None) -> None:
     p.add_argument("--points", type=int, default=4, help="evaluations along the run")
     p.add_argument("--episodes", type=int, default=32, help="evaluation episodes per seed and point")
     args = p.parse_args(argv)
-    overrides = {}
-    for kv in args.overrides:
-        k, sep, v = kv.partition("=")
-        if not sep:
-            p.error(f"override {kv!r}: expected field=value")
-        overrides[k] = ast.literal_eval(v)
+    try:
+        overrides = algorithms.parse_overrides(args.overrides)
+    except ValueError as e:
+        p.error(str(e))
 
     env = registry.make(args.task, backend="native")
     module = algorithms.get(args.algo)

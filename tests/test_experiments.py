@@ -19,6 +19,17 @@ from experiments import launch, presets, stats, update_time
 from experiments.presets import PRESETS, Variant
 from mamujoco_tasks import registry
 
+# -- config overrides of the scripts -------------------------------------------
+
+
+def test_parse_overrides_literals_strings_and_errors():
+    got = algorithms.parse_overrides(("lr=1e-3", "hidden=(64, 64)", "recurrent=True", "value_input=local"))
+    assert got == {"lr": 1e-3, "hidden": (64, 64), "recurrent": True, "value_input": "local"}
+    for bad in ("lr", "=3"):
+        with pytest.raises(ValueError, match="expected field=value"):
+            algorithms.parse_overrides((bad,))
+
+
 # -- presets -------------------------------------------------------------------
 
 
