@@ -64,9 +64,10 @@ class Preset:
     variants: tuple[Variant, ...]
     cpu_steps: int
     """Env steps per seed on the CPU machine (a reduced budget: the tables say so)."""
-    proposed: str
+    proposed: str | None
     """Label of the paper's method; the table gives its probability of
-    improvement over each other variant."""
+    improvement over each other variant. None for a tuning grid, which
+    compares no method with another."""
     full_steps: int = 5_000_000
     """The paper's budget (seed section 4.1.2)."""
     seeds: tuple[int, ...] = (0, 1, 2, 3, 4)
@@ -83,6 +84,11 @@ class Preset:
     where all of `tasks` do not fit the CPU version's 90 minutes at a budget
     that measures anything; None: all of `tasks`. `--full` runs all of them."""
 
+    @property
+    def tuning(self) -> bool:
+        """A tuning grid (`lr_grid`): the table picks each learner's best variant."""
+        return self.figure == TUNING
+
     def tasks_for(self, full: bool) -> tuple[str, ...]:
         """The tasks of the `--full` grid or of the CPU version."""
         return self.tasks if full or self.cpu_tasks is None else self.cpu_tasks
@@ -92,6 +98,33 @@ class Preset:
             if v.label == label:
                 return v
         raise ValueError(f"variant: no {label!r} in this preset (has {[v.label for v in self.variants]})")
+
+
+TUNING = "tuning"
+"""The `figure` of a tuning grid."""
+LR_FIELDS: dict[str, tuple[str, ...]] = {"coma": ("lr", "critic_lr"), "maac": ("critic_lr", "policy_lr")}
+"""algo -> every learning-rate field of its Config (default: `lr` alone)."""
+TUNING_LRS = (1e-4, 3e-4, 1e-3)
+"""The one learning-rate grid every learner gets: the seed paper's 1e-4 (every
+Config's default) and two steps of about 3x above it, up to the 1e-3 the
+slow tests of COMA and HiT-MAC used and past MAPPO's 7e-4."""
+
+
+def _lr_label(lr: float) -> str:
+    """1e-4 -> "1e-4", 3e-4 -> "3e-4"."""
+    mantissa, exponent = f"{lr:.0e}".split("e")
+    return f"{mantissa}e{int(exponent)}"
+
+
+def lr_grid(*algos: str, lrs: tuple[float, ...] = TUNING_LRS) -> tuple[Variant, ...]:
+    """`algo-lr<value>` variants: each algorithm at its Config defaults with
+    every learning rate (`LR_FIELDS`) set to each value of `lrs`, the same grid
+    for every algorithm; nothing else is overridden."""
+    return tuple(
+        Variant(f"{a}-lr{_lr_label(lr)}", a, tuple((f, lr) for f in LR_FIELDS.get(a, ("lr",))))
+        for a in algos
+        for lr in lrs
+    )
 
 
 NAV_ALGOS = ("iql", "coma", "qmix", "mappo", "hmaac")
@@ -110,14 +143,19 @@ FORAGE_ALGOS = ("rps", "maac")
 # --chunk-steps 2000 --warmup-steps 2000 --repeats 2 --tasks TASK`
 # (benchmarks/RESULTS.md, "Training speed, 5 seeds"); MAAC's from forage-time's
 # own foraging-6 and foraging-9 runs (1,111 s and 1,770 s for 30k env steps x 5
-# seeds: 88 and 81 env steps/s at 10 agents; train_speed gave 68 at load 4).
-# The learners differ up to 16-fold (HMaAC's 40 gradient steps per
-# iteration, MAAC's batch of 1024 through an attention critic), so one rate
-# per family misjudged presets by hours. Other agent counts scale as 1/N (the env's and the per-agent
-# networks' cost is per robot). The machine was shared while they were
-# measured (load 2-4): these are rates at moderate load.
+# seeds: 88 and 81 env steps/s at 10 agents; train_speed gave 68 at load 4);
+# IPPO's and MAAC's navigation rates from the same benchmark on a quiet
+# machine ("IPPO, MAAC and MAPPO on navigation-6", 2026-12-18). The learners
+# differ up to 16-fold (HMaAC's 40 gradient steps per iteration, MAAC's batch
+# of 1024 through an attention critic), so one rate per family misjudged
+# presets by hours. Other agent counts scale as 1/N (the env's and the
+# per-agent networks' cost is per robot). The machine was shared while most
+# were measured (load 2-4): these are rates at moderate load.
 CPU_RATE: dict[str, tuple[int, dict[str, float]]] = {
-    "navigation": (6, {"iql": 1957.0, "qmix": 1506.0, "hmaac": 288.0, "coma": 3154.0, "mappo": 1802.0}),
+    "navigation": (
+        6,
+        {"iql": 1957.0, "qmix": 1506.0, "hmaac": 288.0, "coma": 3154.0, "mappo": 1802.0, "ippo": 1832.0, "maac": 131.0},
+    ),
     "coverage": (
         4,
         {"iql": 4395.0, "qmix": 3177.0, "hmaac": 533.0, "coma": 8404.0, "mappo": 4155.0, "hitmac": 2384.0},
@@ -254,6 +292,23 @@ PRESETS = {
         ),
         cpu_steps=70_000,
         proposed="hmaac",
+    ),
+    # -- tuning (the one budget every learner gets; experiments/TUNING.md) ---
+    # Each learner of the navigation-2 learning tests at its defaults and the
+    # three learning rates of TUNING_LRS, at the tests' budget and seeds: the
+    # table names each learner's best rate by its normalised score, which the
+    # second seed set (tests/learning.py) then has to confirm. HiT-MAC's and
+    # R-PS's tests run on coverage and foraging, which get grids of their own.
+    "tune-nav2": Preset(
+        TUNING,
+        ("navigation-2",),
+        # the cheapest learners first, so a grid cut short has whole learners
+        lr_grid("coma", "iql", "mappo", "ippo", "qmix", "hmaac", "maac"),
+        cpu_steps=200_000,
+        full_steps=200_000,
+        proposed=None,
+        eval_points=4,
+        eval_episodes=32,
     ),
     # A minutes-long grid for tests and for checking an install: a 2-robot
     # scene, the paper's method and a baseline.

@@ -8,10 +8,13 @@
   were timed (`load_1min`);
 - `<preset>.png`: the figure (`experiments/plot.py`);
 - `table.md`: final performance per task and variant (mean and IQM with
-  95% stratified-bootstrap intervals over seeds, rliable), the
-  probability of improvement of the proposed method over each other
-  variant, the reference policies, and the status of every run not done;
-  it states what it reports, the budget, the seeds and the task versions.
+  95% stratified-bootstrap intervals over seeds, rliable, and the mean
+  normalised between the reference policies: 0 uniform random, 1 the
+  task's scripted controller), the probability of improvement of the
+  proposed method over each other variant, the reference policies, and the
+  status of every run not done; for a tuning grid, each learner's best
+  variant by normalised mean instead of the probabilities of improvement.
+  It states what it reports, the budget, the seeds and the task versions.
 """
 
 from __future__ import annotations
@@ -144,18 +147,31 @@ def _table(preset_name, preset, outcomes, tasks, labels, scores, refs, steps, se
         f"Intervals: 95% stratified bootstrap over seeds (rliable, {stats.REPS:,} resamples). "
         f"Written {time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())}.",
         "",
-        "| task | variant | mean [95% CI] | IQM [95% CI] |",
-        "| --- | --- | --- | --- |",
+        "| task | variant | mean [95% CI] | IQM [95% CI] | normalised mean [95% CI] |",
+        "| --- | --- | --- | --- | --- |",
     ]
     status = {(o.spec.task, o.spec.variant.label): o.status for o in outcomes}
+    normalised = {}  # (task, label) -> normalised mean (point, low, high)
     for t in tasks:
         for lab in labels:
             s = stats.score_matrix(score_rows, lab, [t], column, seeds)
             if status.get((t, lab)) != DONE or s is None:
-                out.append(f"| {t} | {lab} | {status.get((t, lab), 'not in grid')} | |")
+                out.append(f"| {t} | {lab} | {status.get((t, lab), 'not in grid')} | | |")
                 continue
             m = stats.mean_and_iqm(s)
-            out.append(f"| {t} | {lab} | {stats.fmt(m['mean'])} | {stats.fmt(m['iqm'])} |")
+            norm = normalise(m["mean"], *refs.get(t, (None, None)))
+            if norm is not None:
+                normalised[(t, lab)] = norm
+            cell = "n/a" if norm is None else stats.fmt(norm)
+            out.append(f"| {t} | {lab} | {stats.fmt(m['mean'])} | {stats.fmt(m['iqm'])} | {cell} |")
+    if normalised:
+        out += [
+            "",
+            "Normalised: 0 for the uniform random policy, 1 for the task's scripted controller "
+            "(the reference policies below), an affine map of the mean and its interval.",
+        ]
+    if preset.tuning:
+        out += _tuning_choice(preset, tasks, normalised)
     if refs:
         out += ["", "Reference policies (dashed lines in the figure), same measure, on fixed episodes:", ""]
         out += ["| task | uniform random | scripted |", "| --- | --- | --- |"]
@@ -164,7 +180,7 @@ def _table(preset_name, preset, outcomes, tasks, labels, scores, refs, steps, se
             out.append(f"| {t} | {rnd:.2f} | {'n/a' if scr is None else f'{scr:.2f}'} |")
     proposed = preset.proposed
     others = [lab for lab in labels if lab != proposed]
-    if scores.get(proposed) is not None and others:
+    if proposed is not None and scores.get(proposed) is not None and others:
         out += [
             "",
             f"Probability of improvement of {proposed} over each variant (rliable: P(a run of {proposed} "
@@ -181,3 +197,33 @@ def _table(preset_name, preset, outcomes, tasks, labels, scores, refs, steps, se
             else:
                 out.append(f"| {lab} | {stats.fmt(stats.probability_of_improvement(scores[proposed], scores[lab]))} |")
     return "\n".join(out) + "\n"
+
+
+def normalise(value: tuple[float, float, float], random: float | None, scripted: float | None):
+    """`(point, low, high)` mapped so that `random` is 0 and `scripted` 1, or
+    None without a scripted reference (or one no better than random)."""
+    if random is None or scripted is None or not scripted > random:
+        return None
+    return tuple((v - random) / (scripted - random) for v in value)
+
+
+def _tuning_choice(preset, tasks, normalised) -> list[str]:
+    """Each learner's best variant per task by normalised mean, and what of
+    its grid is not done (a choice from part of a grid says so)."""
+    out = [
+        "",
+        "Each learner's best variant by normalised mean (the tuning choice, to be confirmed on a second seed set):",
+        "",
+        "| task | learner | best variant | normalised mean [95% CI] | grid done |",
+        "| --- | --- | --- | --- | --- |",
+    ]
+    for t in tasks:
+        for algo in dict.fromkeys(v.algo for v in preset.variants):
+            mine = [v.label for v in preset.variants if v.algo == algo]
+            done = [lab for lab in mine if (t, lab) in normalised]
+            if not done:
+                out.append(f"| {t} | {algo} | none | | 0 of {len(mine)} |")
+                continue
+            best = max(done, key=lambda lab: normalised[(t, lab)][0])
+            out.append(f"| {t} | {algo} | {best} | {stats.fmt(normalised[(t, best)])} | {len(done)} of {len(mine)} |")
+    return out

@@ -38,6 +38,9 @@ def test_presets_budgets_and_seeds():
         if name == "smoke":
             continue
         assert len(p.seeds) >= 5, name
+        if p.tuning:  # at the learning tests' budget, however long the grid takes
+            assert p.proposed is None and p.full_steps == p.cpu_steps, name
+            continue
         assert p.full_steps == 5_000_000, name
         # Sized for about 90 minutes on the CPU machine with every variant written; the
         # update-time preset's budget is what its measure needs (R-PS past its pre-training).
@@ -72,10 +75,51 @@ def test_rps_without_roles_is_qmix_with_the_shared_settings():
         assert getattr(q, f.name) == getattr(r, f.name), f.name
     # and no learner gets a preset-only setting the others do not
     for name, preset in PRESETS.items():
+        if preset.tuning:
+            continue  # the same grid for every learner (test_tuning_grid_is_the_same_for_every_learner)
         for v in preset.variants:
             assert set(dict(v.overrides)) <= {"alpha", "l1_coef", "high_level_period", "flat"}, (name, v)
     assert dict(p.variant("rps-no-l1").overrides)["l1_coef"] == 0.0
     assert dict(p.variant("rps-no-intrinsic").overrides)["alpha"] == 0.0
+
+
+def test_tuning_grid_is_the_same_for_every_learner():
+    grids = {name: p for name, p in PRESETS.items() if p.tuning}
+    assert grids
+    for name, p in grids.items():
+        algos = list(dict.fromkeys(v.algo for v in p.variants))
+        for algo in algos:
+            fields = [f.name for f in dataclasses.fields(algorithms.get(algo).Config)]
+            lr_fields = tuple(f for f in fields if f == "lr" or f.endswith("_lr"))
+            assert presets.LR_FIELDS.get(algo, ("lr",)) == lr_fields, (algo, lr_fields)
+            mine = [v for v in p.variants if v.algo == algo]
+            # every learning rate of the Config at each value of the one grid, nothing else
+            assert [dict(v.overrides) for v in mine] == [dict.fromkeys(lr_fields, lr) for lr in presets.TUNING_LRS]
+            assert [v.label for v in mine] == [f"{algo}-lr1e-4", f"{algo}-lr3e-4", f"{algo}-lr1e-3"]
+            assert launch.precheck(_spec(mine[0], task=p.tasks[0])) is None, (name, algo)
+
+
+def test_normalised_scores_and_the_tuning_choice(tmp_path, monkeypatch):
+    from experiments import references, report
+
+    assert report.normalise((-300.0, -400.0, -200.0), -500.0, -100.0) == (0.5, 0.25, 0.75)
+    assert report.normalise((1.0, 0.0, 2.0), -1.0, None) is None
+    assert report.normalise((1.0, 0.0, 2.0), -1.0, -1.0) is None  # no span between the references
+    name, p = "tune-nav2", PRESETS["tune-nav2"]
+    outcomes = [o for o in _fake_outcomes(name) if o.spec.variant.algo in ("iql", "coma")]
+    for o in outcomes:  # iql's 3e-4 and coma's 1e-4 score best; coma's 1e-3 did not finish
+        bonus = {"iql-lr3e-4": 5.0, "coma-lr1e-4": 3.0}.get(o.spec.variant.label, 0.0)
+        for r in o.rows:
+            r["measure"] += bonus
+    outcomes = [o for o in outcomes if o.spec.variant.label != "coma-lr1e-3"]
+    monkeypatch.setattr(references, "cached", lambda *a, **k: (0.0, 10.0))
+    md = report.write(name, p, outcomes, str(tmp_path), 1000, (0, 1, 2), False)
+    # the made-up measure at the last step is 10 + seed + 2 agents: mean 13 (+ the bonus)
+    assert "| navigation-2-v1 | iql-lr1e-4 | 13.00 [" in md and "| 1.30 [" in md
+    assert "| navigation-2-v1 | iql | iql-lr3e-4 | 1.80 [" in md and "| 3 of 3 |" in md
+    assert "| navigation-2-v1 | coma | coma-lr1e-4 | 1.60 [" in md and "| 2 of 3 |" in md
+    assert "| navigation-2-v1 | mappo | none | | 0 of 3 |" in md
+    assert "Probability of improvement" not in md
 
 
 # -- statuses ------------------------------------------------------------------
