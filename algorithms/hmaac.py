@@ -96,8 +96,8 @@ class Config:
     Q_i(s, g_i, a_1..a_N), the seed's. Under test: on navigation-6 the centralised critic's
     intrinsic reward stays at the random policy's level for 300k env steps; the local one's
     rises within 30k, and with the conflict penalty the greedy hierarchy is at about 0.43 after
-    100k and 0.54 after 200k (0.02 at the defaults), and scores 0.525 at 1M (seeds 0-2; its
-    curve peaks at 300k). With the penalty it scores 0.84 on both navigation-2 seed sets and
+    100k and 0.54 after 200k (0.02 at the defaults), and scores 0.522 at 1M (seeds 0-4, worst
+    0.487; its mean curve peaks at 300k). With the penalty it scores 0.84 on both navigation-2 seed sets and
     0.71 and 0.69 on coverage-2x5's (experiments/LEARNING.md)."""
     smdp: bool = False
     """SMDP variant: an agent also hands control back to the high level once `env.subtask_done` holds."""
