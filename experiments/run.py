@@ -6,6 +6,7 @@ curves, figure and table under `experiments/results/<preset>/`.
     python experiments/run.py smoke --steps 2000     # a quick look
     python experiments/run.py nav6 --full --launcher ray --address auto   # on an existing Ray cluster
     python experiments/run.py --list                 # presets, budgets, estimated CPU minutes
+    python experiments/run.py tune-nav2 --report-only   # the table of the runs finished so far
 
 Each (task, variant) is one `train.py` run with the preset's seeds vmapped
 side by side (`experiments/launch.py`). A run whose rows are saved is
@@ -29,6 +30,9 @@ import algorithms  # noqa: E402
 from experiments import launch, report  # noqa: E402
 from experiments.presets import PRESETS, estimate_minutes  # noqa: E402
 
+NOT_RUN = "not run yet"
+"""The status `--report-only` gives a run not finished."""
+
 
 def main(argv=None) -> list[launch.Outcome]:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -45,6 +49,11 @@ def main(argv=None) -> list[launch.Outcome]:
     p.add_argument("--runs-dir", default="runs/experiments", help="train.py run directories (checkpoints)")
     p.add_argument("--results-dir", default=os.path.join("experiments", "results"))
     p.add_argument("--no-references", action="store_true", help="skip measuring the random/scripted references")
+    p.add_argument(
+        "--report-only",
+        action="store_true",
+        help="write the table and figure from the runs finished so far, running none (the rest: not run yet)",
+    )
     args = p.parse_args(argv)
     if args.list or args.preset is None:
         for name, pr in PRESETS.items():
@@ -74,7 +83,10 @@ def main(argv=None) -> list[launch.Outcome]:
         tasks=preset.tasks_for(args.full),
     )
     print(f"{args.preset} ({preset.figure}): {len(specs)} runs, {steps:,} env steps per seed, seeds {list(seeds)}")
-    outcomes = launch.run_grid(specs, results_dir, args.launcher, args.address, args.ray_cpus)
+    if args.report_only:
+        outcomes = [launch.load_finished(results_dir, s) or launch.Outcome(s, NOT_RUN, [], []) for s in specs]
+    else:
+        outcomes = launch.run_grid(specs, results_dir, args.launcher, args.address, args.ray_cpus)
     md = report.write(
         args.preset, preset, outcomes, results_dir, steps, seeds, args.full, with_references=not args.no_references
     )

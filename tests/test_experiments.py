@@ -277,6 +277,30 @@ def test_a_killed_grid_resumes_its_run_past_a_damaged_checkpoint(tmp_path, capsy
     assert len(again.rows) == len(o.rows)
 
 
+def test_report_only_tables_the_finished_runs_and_runs_none(tmp_path, monkeypatch):
+    from experiments import run
+
+    def no_training(*a, **k):
+        raise AssertionError("--report-only ran a run")
+
+    monkeypatch.setattr(launch, "run_grid", no_training)
+    results, runs = str(tmp_path / "results"), str(tmp_path / "runs")
+    argv = ["smoke", "--report-only", "--no-references", "--results-dir", results, "--runs-dir", runs]
+    out = run.main(argv)
+    assert [o.status for o in out] == [run.NOT_RUN, run.NOT_RUN]
+    # one run finished (made-up rows): the table has its score, the other stays "not run yet"
+    spec = next(s for s in launch.make_specs("smoke", PRESETS["smoke"], 2000, (0, 1), runs) if s.variant.algo == "iql")
+    rows = [
+        {**launch._keys(spec), "seed": s, "step": 2000, "return": -1.0 - s, "measure": -1.0 - s, "num_agents": 2}
+        for s in (0, 1)
+    ]
+    launch.save_outcome(os.path.join(results, "smoke"), launch.Outcome(spec, launch.DONE, rows, []))
+    out = run.main(argv)
+    assert [o.status for o in out] == [run.NOT_RUN, launch.DONE]
+    md = open(os.path.join(results, "smoke", "table.md")).read()
+    assert "| navigation-2-v1 | iql | -1.50 [" in md and "| navigation-2-v1 | hmaac | not run yet |" in md
+
+
 # -- the grid through Ray ------------------------------------------------------
 
 
