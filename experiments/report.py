@@ -25,6 +25,7 @@ from collections.abc import Sequence
 
 import numpy as np
 
+from algorithms import common
 from experiments import launch, plot, references, stats
 from experiments.launch import DONE, UPDATE_COLUMN, Outcome
 
@@ -200,11 +201,12 @@ def _table(preset_name, preset, outcomes, tasks, labels, scores, refs, steps, se
 
 
 def normalise(value: tuple[float, float, float], random: float | None, scripted: float | None):
-    """`(point, low, high)` mapped so that `random` is 0 and `scripted` 1, or
-    None without a scripted reference (or one no better than random)."""
-    if random is None or scripted is None or not scripted > random:
+    """`(point, low, high)` mapped by `common.normalise` (`random` 0, `scripted`
+    1), or None without a scripted reference (or one no better than random)."""
+    if random is None or scripted is None:
         return None
-    return tuple((v - random) / (scripted - random) for v in value)
+    out = np.asarray(common.normalise(np.asarray(value), random, scripted))
+    return None if np.isnan(out).any() else tuple(float(v) for v in out)
 
 
 def _tuning_choice(preset, tasks, normalised) -> list[str]:
