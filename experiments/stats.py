@@ -28,16 +28,28 @@ def _rly():
     return library, metrics
 
 
+def _interval_estimates(scores: dict, fn, reps: int, seed: int):
+    """rliable's `get_interval_estimates`, the same intervals for the same
+    scores and seed on every call: rliable's stratified bootstraps draw their
+    resamples from NumPy's global generator (`np.random.choice` in
+    `update_indices`), not from the `random_state` they are given, so the
+    global generator is seeded for the call and put back after it."""
+    library, _ = _rly()
+    saved = np.random.get_state()
+    np.random.seed(seed)
+    try:
+        return library.get_interval_estimates(scores, fn, reps=reps, random_state=np.random.RandomState(seed))
+    finally:
+        np.random.set_state(saved)
+
+
 def mean_and_iqm(scores: np.ndarray, reps: int = REPS, seed: int = 0) -> dict[str, tuple[float, float, float]]:
     """`{"mean": (point, low, high), "iqm": (...)}` of `scores [seeds, tasks]`,
     95% stratified-bootstrap intervals."""
-    library, metrics = _rly()
+    _, metrics = _rly()
     scores = _check(scores)
-    point, interval = library.get_interval_estimates(
-        {"x": scores},
-        lambda x: np.array([metrics.aggregate_mean(x), metrics.aggregate_iqm(x)]),
-        reps=reps,
-        random_state=np.random.RandomState(seed),
+    point, interval = _interval_estimates(
+        {"x": scores}, lambda x: np.array([metrics.aggregate_mean(x), metrics.aggregate_iqm(x)]), reps, seed
     )
     p, ci = point["x"], interval["x"]
     return {name: (float(p[i]), float(ci[0, i]), float(ci[1, i])) for i, name in enumerate(("mean", "iqm"))}
@@ -49,11 +61,9 @@ def probability_of_improvement(
     """`(P(X > Y), low, high)`: rliable's probability that a run of X scores
     above a run of Y, averaged over tasks, `x`, `y` `[seeds, tasks]`, with a
     95% stratified-bootstrap interval."""
-    library, metrics = _rly()
+    _, metrics = _rly()
     x, y = _check(x), _check(y)
-    point, interval = library.get_interval_estimates(
-        {"p": (x, y)}, metrics.probability_of_improvement, reps=reps, random_state=np.random.RandomState(seed)
-    )
+    point, interval = _interval_estimates({"p": (x, y)}, metrics.probability_of_improvement, reps, seed)
     p, ci = np.ravel(point["p"]), np.ravel(interval["p"])
     return float(p[0]), float(ci[0]), float(ci[1])
 
@@ -62,13 +72,10 @@ def curve_band(values: np.ndarray, reps: int = REPS, seed: int = 0) -> tuple[np.
     """`(mean, low, high)`, each `[T]`: the mean over seeds of `values
     [seeds, T]` (one task's curve) at each evaluation, with 95%
     stratified-bootstrap intervals."""
-    library, _ = _rly()
     v = np.asarray(values, np.float64)
     if v.ndim != 2 or v.shape[0] < 1:
         raise ValueError(f"values: expected [seeds, T], got shape {v.shape}")
-    point, interval = library.get_interval_estimates(
-        {"c": v[:, None, :]}, lambda s: s.mean(axis=(0, 1)), reps=reps, random_state=np.random.RandomState(seed)
-    )
+    point, interval = _interval_estimates({"c": v[:, None, :]}, lambda s: s.mean(axis=(0, 1)), reps, seed)
     return point["c"], interval["c"][0], interval["c"][1]
 
 

@@ -95,7 +95,7 @@ def test_tuning_grid_is_the_same_for_every_learner():
             mine = [v for v in p.variants if v.algo == algo]
             # every learning rate of the Config at each value of the one grid, nothing else
             assert [dict(v.overrides) for v in mine] == [dict.fromkeys(lr_fields, lr) for lr in presets.TUNING_LRS]
-            assert [v.label for v in mine] == [f"{algo}-lr1e-4", f"{algo}-lr3e-4", f"{algo}-lr1e-3"]
+            assert [v.label for v in mine] == [f"{algo}-lr{x}" for x in ("1e-4", "3e-4", "1e-3", "3e-3")]
             assert launch.precheck(_spec(mine[0], task=p.tasks[0])) is None, (name, algo)
 
 
@@ -116,9 +116,9 @@ def test_normalised_scores_and_the_tuning_choice(tmp_path, monkeypatch):
     md = report.write(name, p, outcomes, str(tmp_path), 1000, (0, 1, 2), False)
     # the made-up measure at the last step is 10 + seed + 2 agents: mean 13 (+ the bonus)
     assert "| navigation-2-v1 | iql-lr1e-4 | 13.00 [" in md and "| 1.30 [" in md
-    assert "| navigation-2-v1 | iql | iql-lr3e-4 | 1.80 [" in md and "| 3 of 3 |" in md
-    assert "| navigation-2-v1 | coma | coma-lr1e-4 | 1.60 [" in md and "| 2 of 3 |" in md
-    assert "| navigation-2-v1 | mappo | none | | 0 of 3 |" in md
+    assert "| navigation-2-v1 | iql | iql-lr3e-4 | 1.80 [" in md and "| 4 of 4 |" in md
+    assert "| navigation-2-v1 | coma | coma-lr1e-4 | 1.60 [" in md and "| 3 of 4 |" in md
+    assert "| navigation-2-v1 | mappo | none | | 0 of 4 |" in md
     assert "Probability of improvement" not in md
 
 
@@ -187,6 +187,19 @@ def test_statistics_on_hand_values():
     assert m["mean"][0] == pytest.approx(22.0)
     assert m["iqm"][0] == pytest.approx(3.0)  # the middle three of five
     assert m["mean"][1] <= 22.0 <= m["mean"][2]
+    # the same scores and seed give the same intervals on every call, whatever
+    # NumPy's global generator holds, and leave that generator as it was
+    np.random.seed(123)
+    before = np.random.get_state()[1].copy()
+    assert stats.mean_and_iqm(x, reps=500) == m
+    assert (np.random.get_state()[1] == before).all()
+    np.random.rand()
+    assert stats.mean_and_iqm(x, reps=500) == m
+    assert stats.mean_and_iqm(x, reps=500, seed=1) != m
+    band = stats.curve_band(np.array([[1.0, 2.0], [3.0, 5.0], [0.0, 9.0]]), reps=500)
+    assert all(
+        (a == b).all() for a, b in zip(band, stats.curve_band(np.array([[1.0, 2.0], [3.0, 5.0], [0.0, 9.0]]), reps=500))
+    )
     p, lo, hi = stats.probability_of_improvement(x + 1000.0, x, reps=500)
     assert p == pytest.approx(1.0) and lo == pytest.approx(1.0)
     assert stats.probability_of_improvement(x, x, reps=500)[0] == pytest.approx(0.5)
