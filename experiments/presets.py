@@ -104,10 +104,12 @@ TUNING = "tuning"
 """The `figure` of a tuning grid."""
 LR_FIELDS: dict[str, tuple[str, ...]] = {"coma": ("lr", "critic_lr"), "maac": ("critic_lr", "policy_lr")}
 """algo -> every learning-rate field of its Config (default: `lr` alone)."""
-TUNING_LRS = (1e-4, 3e-4, 1e-3)
+TUNING_LRS = (1e-4, 3e-4, 1e-3, 3e-3)
 """The one learning-rate grid every learner gets: the seed paper's 1e-4 (every
-Config's default) and two steps of about 3x above it, up to the 1e-3 the
-slow tests of COMA and HiT-MAC used and past MAPPO's 7e-4."""
+Config's default) and three steps of about 3x above it, past the 1e-3 the
+slow tests of COMA and HiT-MAC used and MAPPO's 7e-4. 3e-3 was added after
+the grid's first part, where COMA, MAPPO and IPPO scored best at 1e-3, its
+edge then (experiments/TUNING.md)."""
 
 
 def _lr_label(lr: float) -> str:
@@ -295,7 +297,7 @@ PRESETS = {
     ),
     # -- tuning (the one budget every learner gets; experiments/TUNING.md) ---
     # Each learner of the navigation-2 learning tests at its defaults and the
-    # three learning rates of TUNING_LRS, at the tests' budget and seeds: the
+    # four learning rates of TUNING_LRS, at the tests' budget and seeds: the
     # table names each learner's best rate by its normalised score, which the
     # second seed set (tests/learning.py) then has to confirm. HiT-MAC's and
     # R-PS's tests run on coverage and foraging, which get grids of their own.
