@@ -118,12 +118,16 @@ def _lr_label(lr: float) -> str:
     return f"{mantissa}e{int(exponent)}"
 
 
-def lr_grid(*algos: str, lrs: tuple[float, ...] = TUNING_LRS) -> tuple[Variant, ...]:
+def lr_grid(
+    *algos: str, lrs: tuple[float, ...] = TUNING_LRS, required: tuple[tuple[str, object], ...] = ()
+) -> tuple[Variant, ...]:
     """`algo-lr<value>` variants: each algorithm at its Config defaults with
     every learning rate (`LR_FIELDS`) set to each value of `lrs`, the same grid
-    for every algorithm; nothing else is overridden."""
+    for every algorithm. Nothing else is overridden but `required`, the
+    fields a task needs set for the learner to run at all (R-PS's
+    `num_roles` on a 2-robot scene), the same in every variant."""
     return tuple(
-        Variant(f"{a}-lr{_lr_label(lr)}", a, tuple((f, lr) for f in LR_FIELDS.get(a, ("lr",))))
+        Variant(f"{a}-lr{_lr_label(lr)}", a, (*required, *((f, lr) for f in LR_FIELDS.get(a, ("lr",)))))
         for a in algos
         for lr in lrs
     )
@@ -308,6 +312,41 @@ PRESETS = {
         lr_grid("coma", "iql", "mappo", "ippo", "qmix", "hmaac", "maac"),
         cpu_steps=200_000,
         full_steps=200_000,
+        proposed=None,
+        eval_points=4,
+        eval_episodes=32,
+    ),
+    # The same grid for the learners whose learning tests run elsewhere, each
+    # at its test's task and budget (tests/test_hmaac.py, test_hitmac.py,
+    # test_rps.py): HMaAC on coverage-2x5 at 200k, HiT-MAC there at 900k (it
+    # sat at random level up to 360k: experiments/LEARNING.md), R-PS on
+    # foraging-small-2 at 800k with the two roles a 2-robot scene needs.
+    "tune-cov2x5": Preset(
+        TUNING,
+        ("coverage-2x5",),
+        lr_grid("hmaac"),
+        cpu_steps=200_000,
+        full_steps=200_000,
+        proposed=None,
+        eval_points=4,
+        eval_episodes=32,
+    ),
+    "tune-cov2x5-hitmac": Preset(
+        TUNING,
+        ("coverage-2x5",),
+        lr_grid("hitmac"),
+        cpu_steps=900_000,
+        full_steps=900_000,
+        proposed=None,
+        eval_points=5,
+        eval_episodes=32,
+    ),
+    "tune-forage-small2": Preset(
+        TUNING,
+        ("foraging-small-2",),
+        lr_grid("rps", required=(("num_roles", 2),)),
+        cpu_steps=800_000,
+        full_steps=800_000,
         proposed=None,
         eval_points=4,
         eval_episodes=32,

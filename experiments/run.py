@@ -59,7 +59,7 @@ def main(argv=None) -> list[launch.Outcome]:
         for name, pr in PRESETS.items():
             est = estimate_minutes(pr, runnable=tuple(algorithms.ALGORITHMS))
             print(
-                f"{name:14s} {pr.figure:10s} {len(pr.tasks_for(False))} task(s) (CPU; {len(pr.tasks)} with --full) "
+                f"{name:18s} {pr.figure:10s} {len(pr.tasks_for(False))} task(s) (CPU; {len(pr.tasks)} with --full) "
                 f"x {len(pr.variants)} variant(s), "
                 f"{pr.cpu_steps:,} steps (CPU, about {est:.0f} min with today's algorithms), "
                 f"{pr.full_steps:,} (--full), seeds {list(pr.seeds)}"

@@ -94,7 +94,10 @@ def test_tuning_grid_is_the_same_for_every_learner():
             assert presets.LR_FIELDS.get(algo, ("lr",)) == lr_fields, (algo, lr_fields)
             mine = [v for v in p.variants if v.algo == algo]
             # every learning rate of the Config at each value of the one grid, nothing else
-            assert [dict(v.overrides) for v in mine] == [dict.fromkeys(lr_fields, lr) for lr in presets.TUNING_LRS]
+            required = {"rps": {"num_roles": 2}}.get(algo, {}) if "small-2" in p.tasks[0] else {}
+            assert [dict(v.overrides) for v in mine] == [
+                {**required, **dict.fromkeys(lr_fields, lr)} for lr in presets.TUNING_LRS
+            ]
             assert [v.label for v in mine] == [f"{algo}-lr{x}" for x in ("1e-4", "3e-4", "1e-3", "3e-3")]
             assert launch.precheck(_spec(mine[0], task=p.tasks[0])) is None, (name, algo)
 
