@@ -282,14 +282,15 @@ def test_eval_script(uninterrupted, capsys):
 # -- COMA learns ----------------------------------------------------------------
 
 # The best of the four settings measured (the module's defaults but for the learning rates):
-LEARN = coma.Config(lr=1e-3, critic_lr=5e-4)
+LEARN = coma.Config(lr=1e-3, critic_lr=1e-3)
+"""tune-nav2's best rate for COMA, both rates at 1e-3 (experiments/TUNING.md)."""
 
 
 @pytest.mark.slow
 @pytest.mark.xfail(
     strict=True,
     raises=AssertionError,
-    reason="measured 2026-12-15: mean normalised score 0.387 (seeds 0-4), 0.374 (second set) at 200k steps: < 0.4",
+    reason="measured 2026-12-20: mean normalised score 0.367 (seeds 0-4), 0.383 (second set) at 200k steps: < 0.4",
 )
 @learning.BOTH_SEED_SETS
 def test_coma_learns_navigation_2(tmp_path, seeds):
@@ -297,8 +298,12 @@ def test_coma_learns_navigation_2(tmp_path, seeds):
     set fixed before the first run, the second drawn by rule: tests/learning.py), 200k env
     steps each, then greedy evaluation on 64 fresh episodes per seed, scored on the same
     episodes against the uniform random policy (0) and the scripted controller (1).
-    Measured 2026-12-15 (train.py 229 s and 249 s at load 4-6): seeds 0-4 mean 0.387 (worst
-    0.351), second set 0.374 (worst 0.327).
+    Measured 2026-12-20 at LEARN, tune-nav2's best rate (train.py 338 s and 267 s at load 3,
+    beside a navigation-6 run): seeds 0-4 mean 0.367 (worst 0.291), second set 0.383 (worst
+    0.299). The grid's own score of that rate, 0.40 on train.py's last evaluation (32 other
+    episodes per seed), is as close to the threshold from above. Before the grid, at lr 1e-3
+    and critic 5e-4 (2026-12-15, train.py 229 s and 249 s at load 4-6): seeds 0-4 mean 0.387
+    (worst 0.351), second set 0.374 (worst 0.327).
 
     The settings tried, on seeds 0-4 scored on the episodes of keys folded with the last
     iteration (this test's first scoring, through train.py with log_every 10k), mean
