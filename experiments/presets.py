@@ -133,6 +133,21 @@ def lr_grid(
     )
 
 
+def tuning_grid(task: str, grid: tuple[Variant, ...], steps: int, eval_points: int = 4) -> Preset:
+    """A tuning preset: `grid` (`lr_grid`) on one task at one budget, the same
+    on the CPU and with `--full`, scored on 32 episodes per seed."""
+    return Preset(
+        TUNING,
+        (task,),
+        grid,
+        cpu_steps=steps,
+        full_steps=steps,
+        proposed=None,
+        eval_points=eval_points,
+        eval_episodes=32,
+    )
+
+
 NAV_ALGOS = ("iql", "coma", "qmix", "mappo", "hmaac")
 COV_ALGOS = ("hitmac", "qmix", "coma", "mappo", "iql", "hmaac")
 FORAGE_ALGOS = ("rps", "maac")
@@ -305,52 +320,20 @@ PRESETS = {
     # table names each learner's best rate by its normalised score, which the
     # second seed set (tests/learning.py) then has to confirm. HiT-MAC's and
     # R-PS's tests run on coverage and foraging, which get grids of their own.
-    "tune-nav2": Preset(
-        TUNING,
-        ("navigation-2",),
+    "tune-nav2": tuning_grid(
+        "navigation-2",
         # the cheapest learners first, so a grid cut short has whole learners
         lr_grid("coma", "iql", "mappo", "ippo", "qmix", "hmaac", "maac"),
-        cpu_steps=200_000,
-        full_steps=200_000,
-        proposed=None,
-        eval_points=4,
-        eval_episodes=32,
+        200_000,
     ),
     # The same grid for the learners whose learning tests run elsewhere, each
     # at its test's task and budget (tests/test_hmaac.py, test_hitmac.py,
     # test_rps.py): HMaAC on coverage-2x5 at 200k, HiT-MAC there at 900k (it
     # sat at random level up to 360k: experiments/LEARNING.md), R-PS on
     # foraging-small-2 at 800k with the two roles a 2-robot scene needs.
-    "tune-cov2x5": Preset(
-        TUNING,
-        ("coverage-2x5",),
-        lr_grid("hmaac"),
-        cpu_steps=200_000,
-        full_steps=200_000,
-        proposed=None,
-        eval_points=4,
-        eval_episodes=32,
-    ),
-    "tune-cov2x5-hitmac": Preset(
-        TUNING,
-        ("coverage-2x5",),
-        lr_grid("hitmac"),
-        cpu_steps=900_000,
-        full_steps=900_000,
-        proposed=None,
-        eval_points=5,
-        eval_episodes=32,
-    ),
-    "tune-forage-small2": Preset(
-        TUNING,
-        ("foraging-small-2",),
-        lr_grid("rps", required=(("num_roles", 2),)),
-        cpu_steps=800_000,
-        full_steps=800_000,
-        proposed=None,
-        eval_points=4,
-        eval_episodes=32,
-    ),
+    "tune-cov2x5": tuning_grid("coverage-2x5", lr_grid("hmaac"), 200_000),
+    "tune-cov2x5-hitmac": tuning_grid("coverage-2x5", lr_grid("hitmac"), 900_000, eval_points=5),
+    "tune-forage-small2": tuning_grid("foraging-small-2", lr_grid("rps", required=(("num_roles", 2),)), 800_000),
     # A minutes-long grid for tests and for checking an install: a 2-robot
     # scene, the paper's method and a baseline.
     "smoke": Preset(
