@@ -281,7 +281,6 @@ def test_eval_script(uninterrupted, capsys):
 
 # -- COMA learns ----------------------------------------------------------------
 
-# The best of the four settings measured (the module's defaults but for the learning rates):
 LEARN = coma.Config(lr=1e-3, critic_lr=1e-3)
 """tune-nav2's best rate for COMA, both rates at 1e-3 (experiments/TUNING.md)."""
 

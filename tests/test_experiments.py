@@ -199,10 +199,9 @@ def test_statistics_on_hand_values():
     np.random.rand()
     assert stats.mean_and_iqm(x, reps=500) == m
     assert stats.mean_and_iqm(x, reps=500, seed=1) != m
-    band = stats.curve_band(np.array([[1.0, 2.0], [3.0, 5.0], [0.0, 9.0]]), reps=500)
-    assert all(
-        (a == b).all() for a, b in zip(band, stats.curve_band(np.array([[1.0, 2.0], [3.0, 5.0], [0.0, 9.0]]), reps=500))
-    )
+    curves = np.array([[1.0, 2.0], [3.0, 5.0], [0.0, 9.0]])
+    band = stats.curve_band(curves, reps=500)
+    assert all((a == b).all() for a, b in zip(band, stats.curve_band(curves, reps=500)))
     p, lo, hi = stats.probability_of_improvement(x + 1000.0, x, reps=500)
     assert p == pytest.approx(1.0) and lo == pytest.approx(1.0)
     assert stats.probability_of_improvement(x, x, reps=500)[0] == pytest.approx(0.5)
