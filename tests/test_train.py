@@ -410,12 +410,14 @@ def test_sharded_run_matches_one_device(uninterrupted, tmp_path):
 def test_iql_learns_navigation_2(tmp_path, seeds):
     """5 seeds vmapped (seeds 0-4 fixed before the first run; the second set
     drawn by rule, tests/learning.py), 200k env steps each, the
-    default Config (the paper's lr 1e-4; 4 gradient steps per 16 env steps,
-    experiments/LEARNING.md), each seed's greedy policy scored on 64 fresh
-    episodes. Pass: mean normalised score >= 0.5, every seed >= 0.3.
-    Measured with experiments/probe.py on other episodes: mean 0.65, worst
-    0.54, 392 s at load 7; this test on the second seeds (2026-12-14 16:29 UTC,
-    load 1-2): mean 0.673, worst 0.567, 167 s."""
-    out = learning.train_and_score("iql", iql.Config(), "navigation-2", 200_000, seeds, tmp_path)
+    default Config (4 gradient steps per 16 env steps, experiments/LEARNING.md)
+    at lr 3e-4, the best rate of the tuning grid (experiments/TUNING.md: 0.84
+    against 0.71 at the paper's 1e-4), each seed's greedy policy scored on 64
+    fresh episodes. Pass: mean normalised score >= 0.5, every seed >= 0.3.
+    Measured (2026-12-20 21:51-22:05 UTC, load 5, beside two training runs):
+    seeds 0-4 mean 0.798, worst 0.767 (374 s); second seeds mean 0.784, worst
+    0.716 (397 s). At the default lr 1e-4 the second seeds gave mean 0.673,
+    worst 0.567 (2026-12-14)."""
+    out = learning.train_and_score("iql", iql.Config(lr=3e-4), "navigation-2", 200_000, seeds, tmp_path)
     assert out["normalised_score"].mean() >= 0.5, out
     assert out["normalised_score"].min() >= 0.3, out
