@@ -133,12 +133,14 @@ def test_smoke(learner, env):
 def test_qmix_learns_navigation_2(tmp_path, seeds):
     """5 seeds vmapped (the first set fixed before the first run, the second
     drawn by rule: tests/learning.py), 200k env steps each, the default
-    Config (the paper's lr 1e-4; 16 updates per 64 env steps, a target copy
-    every 1000 env steps), each seed's greedy policy scored on 64 fresh
-    episodes against random (0) and the scripted controller (1). Pass: mean
-    normalised score >= 0.5, every seed >= 0.3. Measured (15:09-15:20 UTC, load
-    2-6): seeds 0-4 mean 0.544, worst 0.475; second seeds mean 0.573, worst
-    0.505 (661 s for both)."""
-    out = learning.train_and_score("qmix", qmix.Config(), "navigation-2", 200_000, seeds, tmp_path)
+    Config (16 updates per 64 env steps, a target copy every 1000 env steps)
+    at lr 1e-3, the best rate of the tuning grid (experiments/TUNING.md: 0.76
+    against 0.57 at the paper's 1e-4), each seed's greedy policy scored on 64
+    fresh episodes against random (0) and the scripted controller (1). Pass:
+    mean normalised score >= 0.5, every seed >= 0.3. Measured (2026-12-20
+    22:31-22:54 UTC, load 4-5, beside two training runs): seeds 0-4 mean
+    0.740, worst 0.721 (629 s); second seeds mean 0.747, worst 0.615 (650 s). At lr
+    1e-4: 0.544 (worst 0.475) and 0.573 (worst 0.505)."""
+    out = learning.train_and_score("qmix", qmix.Config(lr=1e-3), "navigation-2", 200_000, seeds, tmp_path)
     assert out["normalised_score"].mean() >= 0.5, out
     assert out["normalised_score"].min() >= 0.3, out
