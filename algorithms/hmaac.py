@@ -97,7 +97,7 @@ class Config:
     intrinsic reward stays at the random policy's level for 300k env steps; the local one's
     rises within 30k, and with the conflict penalty the greedy hierarchy is at about 0.43 after
     100k and 0.54 after 200k (0.02 at the defaults), and scores 0.522 at 1M (seeds 0-4, worst
-    0.487; the second set's first three seeds 0.552, 0.582, 0.606; its mean curve peaks at 300k).
+    0.487; the second set 0.575, worst 0.538; its mean curve peaks at 300k).
     With the penalty it scores 0.84 on both navigation-2 seed sets and 0.71 and 0.69 on
     coverage-2x5's (experiments/LEARNING.md)."""
     smdp: bool = False
