@@ -256,7 +256,9 @@ def test_learns_coverage_2x5(tmp_path, seeds):
     Measured (2026-12-14 18:16-18:43 UTC, both sets side by side with a
     third run, load 4-5; train.py about 1550 s each): seeds 0-4 mean 0.655,
     worst 0.584 (greedy 100-111, random 42-54, scripted 133-138); second
-    set mean 0.662, worst 0.637."""
+    set mean 0.662, worst 0.637. Rerun on a new machine with mujoco 4.2.0
+    (2026-12-20 23:56-00:25 UTC, both sets side by side, train.py 1730 s
+    each): the same per-seed scores to three digits."""
     out = learning.train_and_score("hmaac", hmaac.Config(), "coverage-2x5", 200_000, seeds, tmp_path)
     assert out["normalised_score"].mean() >= 0.5, out
 
