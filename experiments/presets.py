@@ -133,6 +133,23 @@ def lr_grid(
     )
 
 
+def batch_grid(lr: float, sizes: dict[str, tuple[tuple[int, int], ...]]) -> tuple[Variant, ...]:
+    """`algo-lr<lr>-<envs>x<steps>` variants: each on-policy algorithm at its
+    Config defaults with every learning rate at `lr` and its batch per update
+    set to each (num_envs, rollout_len) of `sizes[algo]`: the on-policy
+    learners' counterpart of the update ratio the off-policy ones were tuned on
+    (experiments/TUNING.md)."""
+    return tuple(
+        Variant(
+            f"{a}-lr{_lr_label(lr)}-{e}x{t}",
+            a,
+            (*((f, lr) for f in LR_FIELDS.get(a, ("lr",))), ("num_envs", e), ("rollout_len", t)),
+        )
+        for a, pairs in sizes.items()
+        for e, t in pairs
+    )
+
+
 def tuning_grid(task: str, grid: tuple[Variant, ...], steps: int, eval_points: int = 4) -> Preset:
     """A tuning preset: `grid` (`lr_grid`) on one task at one budget, the same
     on the CPU and with `--full`, scored on 32 episodes per seed."""
@@ -324,6 +341,25 @@ PRESETS = {
         "navigation-2",
         # the cheapest learners first, so a grid cut short has whole learners
         lr_grid("coma", "iql", "mappo", "ippo", "qmix", "hmaac", "maac"),
+        200_000,
+    ),
+    # The on-policy learners' batch per update (env steps of data per gradient
+    # phase), at their tune-nav2 best rate, 1e-3 for all three: 100 to 3200 env
+    # steps in rollouts of 25; their defaults (COMA 8 x 25, MAPPO and IPPO
+    # 32 x 100) are tune-nav2's own runs at that rate. The off-policy value
+    # learners' counterpart is the update ratio tuned in experiments/LEARNING.md.
+    "tune-nav2-batch": tuning_grid(
+        "navigation-2",
+        batch_grid(
+            1e-3,
+            {
+                "coma": ((4, 25), (16, 25), (32, 25)),
+                # 64 x 25, then 128 x 25 (the shape of the reference's MPE runs)
+                # added after MAPPO scored best at the edge of the grid then
+                "mappo": ((8, 25), (16, 25), (32, 25), (64, 25), (128, 25)),
+                "ippo": ((8, 25), (16, 25), (32, 25), (64, 25), (128, 25)),
+            },
+        ),
         200_000,
     ),
     # The same grid for the learners whose learning tests run elsewhere, each

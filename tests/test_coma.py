@@ -311,7 +311,9 @@ def test_coma_learns_navigation_2(tmp_path, seeds):
     Training returns of every setting tried (also rollouts of 10 steps, and critic lr 1e-3)
     flatten at -350 to -370 from 100k to 200k steps (random -490, scripted -160) while the
     policies keep sharpening (max probability 0.6 -> 0.7-0.75): the greedy robots drift
-    towards the landmarks but occupy one on 1-5% of final steps. Strict xfail: once COMA
-    passes 0.4 here, this marker must go."""
+    towards the landmarks but occupy one on 1-5% of final steps. The batch per update, tuned
+    at this rate like MAPPO's and IPPO's (tune-nav2-batch, 2026-12-21: 4, 16 and 32 envs x 25
+    steps), gave 0.34, 0.37 and 0.37 against the default 8 envs' 0.40, so LEARN keeps it.
+    Strict xfail: once COMA passes 0.4 here, this marker must go."""
     out = learning.train_and_score("coma", LEARN, "navigation-2", 200_000, seeds, tmp_path)
     assert out["normalised_score"].mean() >= 0.4, out

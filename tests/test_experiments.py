@@ -84,7 +84,7 @@ def test_rps_without_roles_is_qmix_with_the_shared_settings():
 
 
 def test_tuning_grid_is_the_same_for_every_learner():
-    grids = {name: p for name, p in PRESETS.items() if p.tuning}
+    grids = {name: p for name, p in PRESETS.items() if p.tuning and name != "tune-nav2-batch"}
     assert grids
     for name, p in grids.items():
         algos = list(dict.fromkeys(v.algo for v in p.variants))
@@ -100,6 +100,18 @@ def test_tuning_grid_is_the_same_for_every_learner():
             ]
             assert [v.label for v in mine] == [f"{algo}-lr{x}" for x in ("1e-4", "3e-4", "1e-3", "3e-3")]
             assert launch.precheck(_spec(mine[0], task=p.tasks[0])) is None, (name, algo)
+
+
+def test_batch_grid_sets_the_rates_and_the_batch_alone():
+    p = PRESETS["tune-nav2-batch"]
+    assert p.tuning and p.tasks == ("navigation-2",) and p.cpu_steps == 200_000
+    for v in p.variants:
+        envs, steps = (int(x) for x in v.label.rsplit("-", 1)[1].split("x"))
+        rates = presets.LR_FIELDS.get(v.algo, ("lr",))
+        assert dict(v.overrides) == {**dict.fromkeys(rates, 1e-3), "num_envs": envs, "rollout_len": steps}, v
+        assert algorithms.get(v.algo).Config(**dict(v.overrides)).num_envs == envs
+    assert {v.algo for v in p.variants} == {"coma", "mappo", "ippo"}
+    assert launch.precheck(_spec(p.variants[0])) is None
 
 
 def test_normalised_scores_and_the_tuning_choice(tmp_path, monkeypatch):
