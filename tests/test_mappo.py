@@ -290,13 +290,12 @@ def test_eval_script(uninterrupted, capsys):
 
 # -- MAPPO learns ----------------------------------------------------------------
 
-# The reference's MPE learning rate (7e-4, its spread script) and, for the 200k-step budget
-# (the reference trains 20M), a smaller batch and more epochs: 400 env steps per update, 15
-# epochs (the paper's choice for easy tasks), so 500 updates instead of 62 at the defaults.
-# Single-seed curves at equal env steps, greedy at 200k (32 episodes): defaults but lr 7e-4 and
-# 16 x 50 steps: -335; the same with gamma 0.99: -356; this config: -356 (-332 at 100k and 150k);
-# 8 x 25 steps: no better; 4 minibatches: worse. Random about -490, scripted about -160.
-LEARN_CONFIG = mappo.Config(num_envs=16, rollout_len=25, lr=7e-4, epochs=15)
+# MAPPO's defaults at its best point of the two tuning grids every on-policy learner gets
+# (experiments/TUNING.md): lr 1e-3 (tune-nav2) and 64 envs x 25 steps per update
+# (tune-nav2-batch; 1600 env steps, 125 updates of 10 epochs in 200k). Until 2026-12-21 this
+# test ran a setting of its own, found with a few tries (lr 7e-4, 16 x 25 steps, 15 epochs:
+# 0.446 and 0.492 on the two seed sets).
+LEARN_CONFIG = mappo.Config(lr=1e-3, num_envs=64, rollout_len=25)
 
 
 @pytest.mark.slow
@@ -306,16 +305,16 @@ def test_mappo_learns_navigation_2(tmp_path, seeds):
     first run, the second drawn by rule: tests/learning.py), 200k env steps
     each; each seed's greedy policy scored on 64 fresh episodes against the
     uniform random policy (0) and the scripted controller (1) on the same
-    episodes. Pass: mean normalised score over seeds >= 0.4. Measured: seeds
-    0-4 mean 0.446 (worst 0.417); second set (2026-12-15, train.py 310 s at
-    load 4-6) mean 0.492 (worst 0.452)."""
+    episodes. Pass: mean normalised score over seeds >= 0.4. Measured at LEARN_CONFIG
+    (2026-12-21, the two seed sets and IPPO's in 997 s of pytest, beside a training run):
+    seeds 0-4 mean 0.461 (worst 0.422); second set mean 0.429 (worst 0.328)."""
     out = learning.train_and_score("mappo", LEARN_CONFIG, "navigation-2", 200_000, seeds, tmp_path)
     assert out["normalised_score"].mean() >= 0.4, out
 
 
-# IPPO at MAPPO's learning configuration, with no settings of its own: the two differ only in
-# the value input, so the comparison between them is at equal tuning.
-LEARN_IPPO = ippo.Config(**{**dataclasses.asdict(LEARN_CONFIG), "value_input": "local"})
+# IPPO's defaults at its own best point of the same two grids: lr 1e-3 and 16 envs x 25 steps
+# (400 env steps per update). Until 2026-12-21 it ran MAPPO's test setting (0.540 and 0.547).
+LEARN_IPPO = ippo.Config(lr=1e-3, num_envs=16, rollout_len=25)
 
 
 @pytest.mark.slow
@@ -323,8 +322,7 @@ LEARN_IPPO = ippo.Config(**{**dataclasses.asdict(LEARN_CONFIG), "value_input": "
 def test_ippo_learns_navigation_2(tmp_path, seeds):
     """MAPPO's learning test for IPPO (each value function sees its agent's own observation
     only), on the same seed sets, budget and episodes. Pass: mean normalised score >= 0.4.
-    Measured 2026-12-18 (train.py 261 s and 201 s, load 1-2.5): seeds 0-4 mean 0.540 (worst
-    0.449), second set 0.547 (worst 0.450), above MAPPO's 0.446 and 0.492 at the same
-    settings."""
+    Measured at LEARN_IPPO (2026-12-21): seeds 0-4 mean 0.543 (worst 0.522), second set 0.503
+    (worst 0.371), above MAPPO's 0.461 and 0.429 at its own best point."""
     out = learning.train_and_score("ippo", LEARN_IPPO, "navigation-2", 200_000, seeds, tmp_path)
     assert out["normalised_score"].mean() >= 0.4, out

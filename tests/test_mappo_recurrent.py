@@ -223,17 +223,12 @@ def test_train_py_resume_gives_the_same_run(tmp_path, monkeypatch):
 
 # -- recurrent MAPPO learns --------------------------------------------------------
 
-# test_mappo's learning configuration (lr 7e-4, 16 envs x 25 steps, 15 epochs) with the GRU:
-# 800 steps per update in 80 chunks of 10, one minibatch.
+# test_mappo's learning configuration (lr 1e-3, 64 envs x 25 steps, MAPPO's best point of the
+# tuning grids) with the GRU, one minibatch.
 LEARN_RECURRENT = dataclasses.replace(LEARN_CONFIG, recurrent=True)
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(
-    strict=True,
-    raises=AssertionError,
-    reason="measured: mean normalised score 0.337 (seeds 0-4), 0.340 (second set) at 200k steps, below 0.4",
-)
 @learning.BOTH_SEED_SETS
 def test_recurrent_mappo_learns_navigation_2(tmp_path, seeds):
     """Each seed set (tests/learning.py) vmapped in one train.py run, 200k env steps per
@@ -241,12 +236,13 @@ def test_recurrent_mappo_learns_navigation_2(tmp_path, seeds):
     against the uniform random policy (0) and the scripted controller (1) on the same
     episodes. Pass: mean normalised score over seeds >= 0.4 (the feed-forward test's threshold).
 
-    Measured 2026-12-14 (515 s of train.py at a 1-minute load of 2 to 4): scores 0.326, 0.282,
-    0.345, 0.376, 0.356, mean 0.337, where the feed-forward learner at the same settings gets
-    0.446 (tests/test_mappo.py); the second set (2026-12-18, 591 s, mujoco 4.1.0) mean 0.340
-    (worst 0.282), against the feed-forward learner's 0.492. navigation-2's observation is
-    the whole state the robot needs, so the GRU has nothing to remember and costs sample
-    efficiency here; the recurrent option is for partially observable tasks. Strict xfail:
-    once it passes 0.4, this marker must go."""
+    Measured 2026-12-21 at LEARN_RECURRENT (1194 s of pytest for both sets, beside two
+    training runs): seeds 0-4 mean 0.419 (worst 0.329), second set 0.410 (worst 0.335), where
+    the feed-forward learner at the same settings gets 0.461 and 0.429 (tests/test_mappo.py).
+    At the feed-forward test's earlier setting (lr 7e-4, 16 x 25 steps, 15 epochs) it stayed
+    below, 0.337 and 0.340 (2026-12-14 and 18), and was a strict xfail until this run.
+    navigation-2's observation is the whole state the robot needs, so the GRU has nothing to
+    remember and costs sample efficiency here; the recurrent option is for partially
+    observable tasks."""
     out = learning.train_and_score("mappo", LEARN_RECURRENT, "navigation-2", 200_000, seeds, tmp_path)
     assert out["normalised_score"].mean() >= 0.4, out
