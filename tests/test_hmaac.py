@@ -229,20 +229,27 @@ def test_flat_ablation_trains_the_low_level_on_the_env_reward(env):
     assert float(lb.data.reward[:80].max()) < 0
 
 
+LEARN_NAV2 = hmaac.Config(lr=3e-4)
+"""tune-nav2's best rate for HMaAC (experiments/TUNING.md), the rule every learner's test follows."""
+
+
 @pytest.mark.slow
 @learning.BOTH_SEED_SETS
 def test_learns_navigation_2(tmp_path, seeds):
     """5 seeds vmapped (the first set fixed before the first run, the second
     drawn by rule: tests/learning.py), 200k env steps each, the default
-    Config (the paper's lr 1e-4, gamma 0.95, buffers of 10,000; 40 updates
-    per 160 env steps), each seed's greedy hierarchy scored on 64 fresh
+    Config (gamma 0.95, buffers of 10,000; 40 updates per 160 env steps) at
+    LEARN_NAV2's lr 3e-4, each seed's greedy hierarchy scored on 64 fresh
     episodes against random (0) and the scripted controller (1). Pass: mean
-    >= 0.7 and every seed >= 0.4. Measured (2026-12-14 15:20-15:48 UTC, load
+    >= 0.7 and every seed >= 0.4. Measured at lr 3e-4 (2026-12-21, both sets side by
+    side, 1640 s of pytest each, load 2-3): seeds 0-4 mean 0.867, worst 0.752; second
+    seeds mean 0.855, worst 0.793. At the paper's lr 1e-4, the default, until then
+    (2026-12-14 15:20-15:48 UTC, load
     1.6-4): seeds 0-4 mean 0.745, worst 0.700 (train.py 801 s); second seeds
     mean 0.768, worst 0.698 (1442 s for both). On 2026-12-18 (a new machine, mujoco
     4.1.0, load 3.7-5.7): seeds 0-4 0.759, worst 0.735 (1488 s); second seeds 0.747,
     worst 0.668 (1771 s)."""
-    out = learning.train_and_score("hmaac", hmaac.Config(), "navigation-2", 200_000, seeds, tmp_path)
+    out = learning.train_and_score("hmaac", LEARN_NAV2, "navigation-2", 200_000, seeds, tmp_path)
     assert out["normalised_score"].mean() >= 0.7, out
     assert out["normalised_score"].min() >= 0.4, out
 
