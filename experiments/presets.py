@@ -118,6 +118,11 @@ def _lr_label(lr: float) -> str:
     return f"{mantissa}e{int(exponent)}"
 
 
+def _rates(algo: str, lr: float) -> tuple[tuple[str, float], ...]:
+    """Every learning-rate field of `algo`'s Config (`LR_FIELDS`) set to `lr`."""
+    return tuple((f, lr) for f in LR_FIELDS.get(algo, ("lr",)))
+
+
 def lr_grid(
     *algos: str, lrs: tuple[float, ...] = TUNING_LRS, required: tuple[tuple[str, object], ...] = ()
 ) -> tuple[Variant, ...]:
@@ -126,11 +131,7 @@ def lr_grid(
     for every algorithm. Nothing else is overridden but `required`, the
     fields a task needs set for the learner to run at all (R-PS's
     `num_roles` on a 2-robot scene), the same in every variant."""
-    return tuple(
-        Variant(f"{a}-lr{_lr_label(lr)}", a, (*required, *((f, lr) for f in LR_FIELDS.get(a, ("lr",)))))
-        for a in algos
-        for lr in lrs
-    )
+    return tuple(Variant(f"{a}-lr{_lr_label(lr)}", a, (*required, *_rates(a, lr))) for a in algos for lr in lrs)
 
 
 def batch_grid(lr: float, sizes: dict[str, tuple[tuple[int, int], ...]]) -> tuple[Variant, ...]:
@@ -140,11 +141,7 @@ def batch_grid(lr: float, sizes: dict[str, tuple[tuple[int, int], ...]]) -> tupl
     learners' counterpart of the update ratio the off-policy ones were tuned on
     (experiments/TUNING.md)."""
     return tuple(
-        Variant(
-            f"{a}-lr{_lr_label(lr)}-{e}x{t}",
-            a,
-            (*((f, lr) for f in LR_FIELDS.get(a, ("lr",))), ("num_envs", e), ("rollout_len", t)),
-        )
+        Variant(f"{a}-lr{_lr_label(lr)}-{e}x{t}", a, (*_rates(a, lr), ("num_envs", e), ("rollout_len", t)))
         for a, pairs in sizes.items()
         for e, t in pairs
     )
