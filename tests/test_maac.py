@@ -266,7 +266,7 @@ def test_eval_script(uninterrupted, capsys):
 
 # -- MAAC learns -------------------------------------------------------------------
 
-LEARN_CONFIG = maac.Config(critic_lr=1e-3, policy_lr=1e-3, batch_size=128)
+LEARN_CONFIG = maac.Config(critic_lr=1e-3, policy_lr=1e-3)
 
 
 @pytest.mark.slow
@@ -275,15 +275,14 @@ def test_maac_learns_navigation_2(tmp_path, seeds):
     """Five seeds vmapped in one train.py run on navigation-2 (v1; the first
     set fixed before the first run, the second drawn by rule:
     tests/learning.py), 200k env steps each (12.5k updates at one per 16 env
-    steps), the reference's learning rates (1e-3; the seed paper's 1e-4 is
-    slower) and batch 128 (the reference's 1024 costs 8x the time per update
-    on CPU); greedy normalised score (0 = uniform random, 1 = the scripted
-    controller) on 64 fresh episodes per seed. Pass: mean >= 0.4 and every
-    seed >= 0.3. Measured (2026-12-15, train.py 740 s each at load 6, two
-    other runs beside it): seeds 0-4 mean 0.644 (worst 0.615), second set
-    mean 0.650 (worst 0.579). Its first run, scored on other episodes (keys
-    folded with the last iteration, before this test took
-    tests/learning.py's), gave 0.687 (worst 0.663; 0.25 at 40k steps, 0.50
-    at 80k)."""
+    steps), MAAC's defaults at its tune-nav2 best rate, 1e-3 for both rates
+    (also the reference's; experiments/TUNING.md); greedy normalised score
+    (0 = uniform random, 1 = the scripted controller) on 64 fresh episodes
+    per seed. Pass: mean >= 0.4 and every seed >= 0.3. Measured
+    (2026-12-21): second set mean 0.647 (worst 0.587), train.py 1874 s alone;
+    on seeds 0-4, tune-nav2's run of this setting, scored on this measure,
+    gave 0.682 (worst 0.650). Until then the test ran batch 128 (found by
+    hand; 1/8 of the default's time per update): 0.644 (worst 0.615) and
+    0.650 (worst 0.579)."""
     out = learning.train_and_score("maac", LEARN_CONFIG, "navigation-2", 200_000, seeds, tmp_path)
     assert out["normalised_score"].mean() >= 0.4 and out["normalised_score"].min() >= 0.3, out
