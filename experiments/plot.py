@@ -1,6 +1,7 @@
 """Figures of a preset, drawn headless (matplotlib's Agg backend).
 
-- `curves_figure`: one panel per task, x env steps per seed, one line per
+- `curves_figure`: one panel per task (a tuning grid's: per task and
+  learner, `report.curve_panels`), x env steps per seed, one line per
   variant: the mean over seeds with its 95% stratified-bootstrap band
   (`stats.curve_band`), and the task's reference policies as dashed
   horizontal lines (`reference_lines`), as in the paper's Figs. 7, 8, 11, 13.
@@ -18,6 +19,7 @@ matplotlib.use("Agg")  # before pyplot: no display on the machines that draw the
 
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
+from matplotlib.ticker import FuncFormatter  # noqa: E402
 
 from experiments import stats  # noqa: E402
 
@@ -35,6 +37,12 @@ def reference_lines(ax, random: float | None, scripted: float | None) -> None:
         ax.axhline(random, color="0.45", linestyle="--", linewidth=1.0, label="uniform random")
     if scripted is not None and np.isfinite(scripted):
         ax.axhline(scripted, color="black", linestyle="--", linewidth=1.0, label="scripted")
+
+
+@FuncFormatter
+def _thousands(x, _pos):
+    """Env-step ticks as 50k, 1.5M: matplotlib's plain integers overlap in a 3-panel row."""
+    return f"{x / 1e6:g}M" if abs(x) >= 1e6 else f"{x / 1e3:g}k" if x else "0"
 
 
 def _band(ax, x, values, colour, label):
@@ -62,6 +70,7 @@ def curves_figure(
         reference_lines(ax, rnd, scr)
         ax.set_title(task, fontsize=10)
         ax.set_xlabel("env steps per seed")
+        ax.xaxis.set_major_formatter(_thousands)
         ax.set_ylabel(ylabel)
         ax.grid(alpha=0.3)
         if ax.get_legend_handles_labels()[0]:  # a panel no run has finished yet has no lines

@@ -81,6 +81,27 @@ def write(
     return md
 
 
+def curve_panels(preset, rows, tasks, labels, refs) -> list:
+    """The panels of `plot.curves_figure`: one per task, holding every variant;
+    a tuning grid's, one per task and learner (a task's 20-odd curves in one
+    panel hide each other)."""
+    algo = {v.label: v.algo for v in preset.variants}
+    groups = list(dict.fromkeys(algo.get(lab, lab) for lab in labels)) if preset.tuning else [None]
+    panels = []
+    for t, group in ((t, g) for t in tasks for g in groups):
+        curves = {}
+        for lab in labels if group is None else [lab for lab in labels if algo.get(lab, lab) == group]:
+            mine = [r for r in rows if r["task"] == t and r["algo"] == lab]
+            if not mine:
+                continue
+            steps = sorted({r["step"] for r in mine})
+            seeds = sorted({r["seed"] for r in mine})
+            table = {(r["seed"], r["step"]): r["measure"] for r in mine}
+            curves[lab] = (np.array(steps), np.array([[table[(s, x)] for x in steps] for s in seeds]))
+        panels.append((t if group is None else f"{t}: {group}", curves, refs.get(t, (None, None))))
+    return panels
+
+
 def _figure(preset_name, preset, rows, score_rows, column, tasks, labels, refs, agents, results_dir, scores):
     path = os.path.join(results_dir, f"{preset_name}.png")
     ylabel = YLABEL[preset.measure]
@@ -92,18 +113,7 @@ def _figure(preset_name, preset, rows, score_rows, column, tasks, labels, refs, 
                 lines[lab] = (np.array([agents[t] for t in tasks]), scores[lab])
         plot.scale_figure(path, title, lines, ylabel, labels)
         return
-    panels = []
-    for t in tasks:
-        curves = {}
-        for lab in labels:
-            mine = [r for r in rows if r["task"] == t and r["algo"] == lab]
-            if not mine:
-                continue
-            steps = sorted({r["step"] for r in mine})
-            seeds = sorted({r["seed"] for r in mine})
-            table = {(r["seed"], r["step"]): r["measure"] for r in mine}
-            curves[lab] = (np.array(steps), np.array([[table[(s, x)] for x in steps] for s in seeds]))
-        panels.append((t, curves, refs.get(t, (None, None))))
+    panels = curve_panels(preset, rows, tasks, labels, refs)
     plot.curves_figure(path, title, panels, ylabel, labels)
     if len(tasks) > 1 and all(agents[t] is not None for t in tasks):  # the scaling view too
         lines = {lab: (np.array([agents[t] for t in tasks]), s) for lab, s in scores.items() if s is not None}

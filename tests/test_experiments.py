@@ -83,8 +83,13 @@ def test_rps_without_roles_is_qmix_with_the_shared_settings():
     assert dict(p.variant("rps-no-intrinsic").overrides)["alpha"] == 0.0
 
 
+def _batch_grid(preset) -> bool:
+    """A grid over the batch per update (`batch_grid`) rather than over the rates alone."""
+    return any("num_envs" in dict(v.overrides) for v in preset.variants)
+
+
 def test_tuning_grid_is_the_same_for_every_learner():
-    grids = {name: p for name, p in PRESETS.items() if p.tuning and name != "tune-nav2-batch"}
+    grids = {name: p for name, p in PRESETS.items() if p.tuning and not _batch_grid(p)}
     assert grids
     for name, p in grids.items():
         algos = list(dict.fromkeys(v.algo for v in p.variants))
@@ -103,15 +108,17 @@ def test_tuning_grid_is_the_same_for_every_learner():
 
 
 def test_batch_grid_sets_the_rates_and_the_batch_alone():
-    p = PRESETS["tune-nav2-batch"]
-    assert p.tuning and p.tasks == ("navigation-2",) and p.cpu_steps == 200_000
-    for v in p.variants:
-        envs, steps = (int(x) for x in v.label.rsplit("-", 1)[1].split("x"))
-        rates = presets.LR_FIELDS.get(v.algo, ("lr",))
-        assert dict(v.overrides) == {**dict.fromkeys(rates, 1e-3), "num_envs": envs, "rollout_len": steps}, v
-        assert algorithms.get(v.algo).Config(**dict(v.overrides)).num_envs == envs
-    assert {v.algo for v in p.variants} == {"coma", "mappo", "ippo"}
-    assert launch.precheck(_spec(p.variants[0])) is None
+    grids = {name: p for name, p in PRESETS.items() if p.tuning and _batch_grid(p)}
+    assert list(grids) == ["tune-nav2-batch"]
+    for name, p in grids.items():
+        assert p.tasks == ("navigation-2",) and p.cpu_steps == 200_000
+        for v in p.variants:
+            envs, steps = (int(x) for x in v.label.rsplit("-", 1)[1].split("x"))
+            rates = presets.LR_FIELDS.get(v.algo, ("lr",))
+            assert dict(v.overrides) == {**dict.fromkeys(rates, 1e-3), "num_envs": envs, "rollout_len": steps}, v
+            assert algorithms.get(v.algo).Config(**dict(v.overrides)).num_envs == envs
+        assert {v.algo for v in p.variants} == {"coma", "mappo", "ippo"}
+        assert launch.precheck(_spec(p.variants[0], task=p.tasks[0])) is None, name
 
 
 def test_normalised_scores_and_the_tuning_choice(tmp_path, monkeypatch):
@@ -419,6 +426,24 @@ def _fake_outcomes(preset_name: str, seeds=(0, 1, 2)) -> list[launch.Outcome]:
         ups = [{**launch._keys(spec), "seed": s, launch.UPDATE_COLUMN: 0.1 * n + 0.01 * s} for s in seeds]
         out.append(launch.Outcome(spec, launch.DONE, rows, ups if spec.measure == "update_time" else []))
     return out
+
+
+def test_a_tuning_figure_has_a_panel_per_learner():
+    from experiments import report
+
+    for name in ("tune-nav2", "forage-scale"):
+        p = PRESETS[name]
+        rows = [r for o in _fake_outcomes(name) for r in o.rows]
+        tasks = list(dict.fromkeys(r["task"] for r in rows))
+        labels = [v.label for v in p.variants]
+        panels = report.curve_panels(p, rows, tasks, labels, {})
+        if p.tuning:  # one learner's four rates per panel
+            algos = list(dict.fromkeys(v.algo for v in p.variants))
+            assert [title for title, _, _ in panels] == [f"{tasks[0]}: {a}" for a in algos]
+            assert [list(c) for _, c, _ in panels] == [[v.label for v in p.variants if v.algo == a] for a in algos]
+        else:  # a figure's: every variant in its task's panel
+            assert [title for title, _, _ in panels] == tasks
+            assert all(list(c) == labels for _, c, _ in panels)
 
 
 @pytest.mark.parametrize("name", ["forage-time", "forage-scale"])
