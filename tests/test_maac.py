@@ -280,8 +280,8 @@ def test_maac_learns_navigation_2(tmp_path, seeds):
     (0 = uniform random, 1 = the scripted controller) on 64 fresh episodes
     per seed. Pass: mean >= 0.4 and every seed >= 0.3. Measured
     (2026-12-21): second set mean 0.647 (worst 0.587), train.py 1874 s alone;
-    on seeds 0-4, tune-nav2's run of this setting, scored on this measure,
-    gave 0.682 (worst 0.650). Until then the test ran batch 128 (found by
+    seeds 0-4 mean 0.682 (worst 0.650), train.py 2184 s beside a training
+    run, the figures tune-nav2's run of this setting gives on this measure. Until then the test ran batch 128 (found by
     hand; 1/8 of the default's time per update): 0.644 (worst 0.615) and
     0.650 (worst 0.579)."""
     out = learning.train_and_score("maac", LEARN_CONFIG, "navigation-2", 200_000, seeds, tmp_path)
