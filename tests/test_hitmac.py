@@ -25,8 +25,9 @@ H_1 = -(0.75 * np.log(0.75) + 0.25 * np.log(0.25))  # entropy of (0.75, 0.25): 0
 # 20-step episodes, k = 5: four decisions an episode; one iteration is 2 envs x 2 decisions x 5 steps.
 TINY = hitmac.Config(num_envs=2, decisions_per_iteration=2, period=5, hidden=8, lr=1e-3)
 TINY_TASK = dict(episode_length=20)
-LEARN = hitmac.Config(lr=1e-3, hidden=64)
-"""The learning test's settings (experiments/TUNING.md: tried for it)."""
+LEARN = hitmac.Config(lr=1e-3)
+"""The learning test's settings: the defaults at tune-cov2x5-hitmac's best rate
+(experiments/TUNING.md); until 2026-12-21 lr 1e-3 with hidden 64, found by hand."""
 
 
 # -- the assignment ------------------------------------------------------------
@@ -342,7 +343,11 @@ def test_learns_coverage_2x5(tmp_path, seeds):
     hierarchy swings by up to 0.5 per seed between budgets, so the margin over 0.3 on seeds
     0-4 is thin, and the greedy coordinator is still all or none at 900k: what passes is the
     executors tracking every target. This test on seeds 0-4 (2026-12-18, train.py 1700 s at load 8-9) gave
-    the resumed run's figures to the last digit. About 20 minutes of train.py per seed
-    set on this machine alone."""
+    the resumed run's figures to the last digit. All of that at lr 1e-3 with hidden 64.
+
+    Since 2026-12-21 the defaults (hidden 128) at lr 1e-3, tune-cov2x5-hitmac's best rate:
+    second set mean 0.614 (worst 0.426), train.py 1778 s beside two training runs; seeds
+    0-4 0.416 (worst -0.096, seed 4), the grid's run of this setting on this measure.
+    About 20-30 minutes of train.py per seed set on this machine."""
     out = learning.train_and_score("hitmac", LEARN, "coverage-2x5", 900_000, seeds, tmp_path)
     assert out["normalised_score"].mean() >= 0.3, out
