@@ -231,6 +231,8 @@ def test_flat_ablation_trains_the_low_level_on_the_env_reward(env):
 
 LEARN_NAV2 = hmaac.Config(lr=3e-4)
 """tune-nav2's best rate for HMaAC (experiments/TUNING.md), the rule every learner's test follows."""
+LEARN_COV = hmaac.Config(lr=1e-3)
+"""tune-cov2x5's best rate for HMaAC, the same rule (flat there: 0.65-0.66 at every rate)."""
 
 
 @pytest.mark.slow
@@ -258,15 +260,18 @@ def test_learns_navigation_2(tmp_path, seeds):
 @learning.BOTH_SEED_SETS
 def test_learns_coverage_2x5(tmp_path, seeds):
     """The same measure on coverage-2x5 (2 pan-tilt sensors, 5 moving
-    targets; latest version): 5 seeds vmapped, 200k env steps each, the
-    default Config, 64 fresh episodes per seed. Pass: mean >= 0.5.
+    targets; latest version): 5 seeds vmapped, 200k env steps each,
+    LEARN_COV, 64 fresh episodes per seed. Pass: mean >= 0.5.
     Measured (2026-12-14 18:16-18:43 UTC, both sets side by side with a
     third run, load 4-5; train.py about 1550 s each): seeds 0-4 mean 0.655,
     worst 0.584 (greedy 100-111, random 42-54, scripted 133-138); second
     set mean 0.662, worst 0.637. Rerun on a new machine with mujoco 4.2.0
     (2026-12-20 23:56-00:25 UTC, both sets side by side, train.py 1730 s
-    each): the same per-seed scores to three digits."""
-    out = learning.train_and_score("hmaac", hmaac.Config(), "coverage-2x5", 200_000, seeds, tmp_path)
+    each): the same per-seed scores to three digits. All of that at the defaults' lr 1e-4;
+    since 2026-12-21 at LEARN_COV's 1e-3: second set 0.658 (worst 0.641), train.py 1112 s
+    beside two training runs; seeds 0-4 0.650 (worst 0.575), tune-cov2x5's run of this
+    setting on this measure."""
+    out = learning.train_and_score("hmaac", LEARN_COV, "coverage-2x5", 200_000, seeds, tmp_path)
     assert out["normalised_score"].mean() >= 0.5, out
 
 
