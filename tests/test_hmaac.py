@@ -269,8 +269,8 @@ def test_learns_coverage_2x5(tmp_path, seeds):
     (2026-12-20 23:56-00:25 UTC, both sets side by side, train.py 1730 s
     each): the same per-seed scores to three digits. All of that at the defaults' lr 1e-4;
     since 2026-12-21 at LEARN_COV's 1e-3: second set 0.658 (worst 0.641), train.py 1112 s
-    beside two training runs; seeds 0-4 0.650 (worst 0.575), tune-cov2x5's run of this
-    setting on this measure."""
+    beside two training runs; seeds 0-4 0.650 (worst 0.575), train.py 1070 s alone, the
+    figures tune-cov2x5's run of this setting gives on this measure."""
     out = learning.train_and_score("hmaac", LEARN_COV, "coverage-2x5", 200_000, seeds, tmp_path)
     assert out["normalised_score"].mean() >= 0.5, out
 
