@@ -85,12 +85,14 @@ def curve_panels(preset, rows, tasks, labels, refs) -> list:
     """The panels of `plot.curves_figure`: one per task, holding every variant;
     a tuning grid's, one per task and learner (a task's 20-odd curves in one
     panel hide each other)."""
-    algo = {v.label: v.algo for v in preset.variants}
-    groups = list(dict.fromkeys(algo.get(lab, lab) for lab in labels)) if preset.tuning else [None]
+    by_learner: dict[str, list[str]] = {}
+    for v in preset.variants:
+        by_learner.setdefault(v.algo, []).append(v.label)
+    groups = list(by_learner.items()) if preset.tuning else [(None, labels)]
     panels = []
-    for t, group in ((t, g) for t in tasks for g in groups):
+    for t, (group, group_labels) in ((t, g) for t in tasks for g in groups):
         curves = {}
-        for lab in labels if group is None else [lab for lab in labels if algo.get(lab, lab) == group]:
+        for lab in group_labels:
             mine = [r for r in rows if r["task"] == t and r["algo"] == lab]
             if not mine:
                 continue

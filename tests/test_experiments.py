@@ -108,17 +108,16 @@ def test_tuning_grid_is_the_same_for_every_learner():
 
 
 def test_batch_grid_sets_the_rates_and_the_batch_alone():
-    grids = {name: p for name, p in PRESETS.items() if p.tuning and _batch_grid(p)}
-    assert list(grids) == ["tune-nav2-batch"]
-    for name, p in grids.items():
-        assert p.tasks == ("navigation-2",) and p.cpu_steps == 200_000
-        for v in p.variants:
-            envs, steps = (int(x) for x in v.label.rsplit("-", 1)[1].split("x"))
-            rates = presets.LR_FIELDS.get(v.algo, ("lr",))
-            assert dict(v.overrides) == {**dict.fromkeys(rates, 1e-3), "num_envs": envs, "rollout_len": steps}, v
-            assert algorithms.get(v.algo).Config(**dict(v.overrides)).num_envs == envs
-        assert {v.algo for v in p.variants} == {"coma", "mappo", "ippo"}
-        assert launch.precheck(_spec(p.variants[0], task=p.tasks[0])) is None, name
+    assert [name for name, p in PRESETS.items() if p.tuning and _batch_grid(p)] == ["tune-nav2-batch"]
+    p = PRESETS["tune-nav2-batch"]
+    assert p.tasks == ("navigation-2",) and p.cpu_steps == 200_000
+    for v in p.variants:
+        envs, steps = (int(x) for x in v.label.rsplit("-", 1)[1].split("x"))
+        rates = presets.LR_FIELDS.get(v.algo, ("lr",))
+        assert dict(v.overrides) == {**dict.fromkeys(rates, 1e-3), "num_envs": envs, "rollout_len": steps}, v
+        assert algorithms.get(v.algo).Config(**dict(v.overrides)).num_envs == envs
+    assert {v.algo for v in p.variants} == {"coma", "mappo", "ippo"}
+    assert launch.precheck(_spec(p.variants[0])) is None
 
 
 def test_normalised_scores_and_the_tuning_choice(tmp_path, monkeypatch):
