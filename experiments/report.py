@@ -135,6 +135,24 @@ def _figure(preset_name, preset, rows, score_rows, column, tasks, labels, refs, 
         )
 
 
+def _settings(preset) -> str:
+    """The line that says which hyper-parameters the runs used: each learner's
+    Config defaults, and every variant's overrides of them by name."""
+    changed = [v for v in preset.variants if v.overrides]
+    head = (
+        "Settings: every variant at its learner's `Config` defaults (algorithms/<name>.py; "
+        "the seed paper's lr 1e-4 and gamma 0.95 where they apply; experiments/TUNING.md)"
+    )
+    if not changed:
+        return head + ", with no overrides: not at the learning tests' tuned rates."
+    return (
+        head
+        + "; overrides: "
+        + "; ".join(f"{v.label}: " + ", ".join(f"{k}={val}" for k, val in v.overrides) for v in changed)
+        + "."
+    )
+
+
 def _table(preset_name, preset, outcomes, tasks, labels, scores, refs, steps, seeds, full, score_rows, column) -> str:
     budget = "the paper's budget" if full else f"reduced CPU budget; the paper's: {preset.full_steps:,}"
     out = [
@@ -157,6 +175,7 @@ def _table(preset_name, preset, outcomes, tasks, labels, scores, refs, steps, se
             if not full and preset.tasks_for(False) != preset.tasks
             else ""
         ),
+        _settings(preset),
         f"Intervals: 95% stratified bootstrap over seeds (rliable, {stats.REPS:,} resamples). "
         f"Written {time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())}.",
         "",

@@ -141,6 +141,8 @@ def test_normalised_scores_and_the_tuning_choice(tmp_path, monkeypatch):
     assert "| navigation-2-v1 | coma | coma-lr1e-4 | 1.60 [" in md and "| 3 of 4 |" in md
     assert "| navigation-2-v1 | mappo | none | | 0 of 4 |" in md
     assert "Probability of improvement" not in md
+    # the settings line names every variant's overrides of its Config defaults
+    assert "; overrides: coma-lr1e-4: lr=0.0001, critic_lr=0.0001; " in md and "iql-lr3e-3: lr=0.003" in md
 
 
 # -- statuses ------------------------------------------------------------------
@@ -454,6 +456,7 @@ def test_report_of_scaling_presets(tmp_path, name):
     md = report.write(name, p, outcomes, str(tmp_path), 1000, (0, 1, 2), False, with_references=False)
     assert (tmp_path / f"{name}.png").stat().st_size > 10_000
     assert "Seeds: 0 1 2" in md and "1,000 env steps per seed" in md
+    assert "`Config` defaults (algorithms/<name>.py;" in md and "with no overrides" in md
     if name == "forage-time":
         assert "seconds of policy updates per 1000 env steps" in md
         assert launch.read_csv(str(tmp_path / "update_time.csv"))[0][launch.UPDATE_COLUMN] == pytest.approx(0.6)
