@@ -154,7 +154,11 @@ def _settings(preset) -> str:
 
 
 def _table(preset_name, preset, outcomes, tasks, labels, scores, refs, steps, seeds, full, score_rows, column) -> str:
-    budget = "the paper's budget" if full else f"reduced CPU budget; the paper's: {preset.full_steps:,}"
+    if preset.tuning:  # the same budget on the CPU and with --full: its learning test's
+        test = "the budget of the learning test on this task"
+        budget = test if steps == preset.cpu_steps else f"{test}: {preset.cpu_steps:,}"
+    else:
+        budget = "the paper's budget" if full else f"reduced CPU budget; the paper's: {preset.full_steps:,}"
     out = [
         f"## {preset_name} ({preset.figure})",
         "",

@@ -141,6 +141,7 @@ def test_normalised_scores_and_the_tuning_choice(tmp_path, monkeypatch):
     assert "| navigation-2-v1 | coma | coma-lr1e-4 | 1.60 [" in md and "| 3 of 4 |" in md
     assert "| navigation-2-v1 | mappo | none | | 0 of 4 |" in md
     assert "Probability of improvement" not in md
+    assert "1,000 env steps per seed (the budget of the learning test on this task: 200,000)" in md
     # the settings line names every variant's overrides of its Config defaults
     assert "; overrides: coma-lr1e-4: lr=0.0001, critic_lr=0.0001; " in md and "iql-lr3e-3: lr=0.003" in md
 
