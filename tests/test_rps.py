@@ -281,19 +281,23 @@ LEARN = rps.Config(
 def test_rps_learns_small_foraging(tmp_path, seeds):
     """5 seeds vmapped in one train.py run on foraging-small-2 (latest
     version), 800k env steps each, the default Config but `num_roles=2`
-    (the default, K by silhouette, needs 3 agents), each seed's greedy
-    policy scored on 64 fresh episodes against random (0) and the scripted
-    controller (1). Pass: mean >= 0.5.
+    (the default, K by silhouette, needs 3 agents) and lr 3e-4, the best
+    of its rate grid (tune-forage-small2, experiments/TUNING.md), each
+    seed's greedy policy scored on 64 fresh episodes against random (0) and
+    the scripted controller (1). Pass: mean >= 0.5.
 
     The budget: first 500k, from the curve at 200k (0.17, extrapolated),
     where it measured 0.397 (seeds 0-4) and 0.300 (second set). Then the
     curve to 0.5 (benchmarks/RESULTS.md, time to competence, seeds 0-4, 32
     episodes per seed): 0.40 at 500k, 0.47 at 600k, 0.52 at 700k; 800k,
     one more 100k of margin, was fixed from it before this version ran.
-    Measured at 800k (2026-12-15 00:06-00:31 UTC, both sets side by side,
-    load 3.6-4.3; train.py 1458 s and 1464 s): seeds 0-4 mean 0.613, worst
-    0.514; second set mean 0.528, worst 0.475."""
-    cfg = rps.Config(num_roles=2)
+    Measured at 800k at lr 1e-4 (2026-12-15 00:06-00:31 UTC, both sets
+    side by side, load 3.6-4.3; train.py 1458 s and 1464 s): seeds 0-4 mean
+    0.613, worst 0.514; second set mean 0.528, worst 0.475. At lr 3e-4
+    (2026-12-21): second set mean 0.689, worst 0.617 (train.py 1786 s,
+    beside two grid runs); seeds 0-4, the grid's run scored the
+    same way: mean 0.779, worst 0.605."""
+    cfg = rps.Config(num_roles=2, lr=3e-4)
     out = learning.train_and_score("rps", cfg, "foraging-small-2", 800_000, seeds, tmp_path)
     assert out["normalised_score"].mean() >= 0.5, out
 
