@@ -29,8 +29,9 @@ One iteration, all in JAX (`lax.scan` over time, vmap over the env batch):
    returns, with the running mean/std of the returns as in the reference's
    `ValueNorm` (debiased exponential moving averages, beta 0.99999, variance
    floored at 1e-2); values are denormalised for GAE;
-4. `epochs` passes over the batch in `num_minibatches` minibatches
-   (suggestion 3: few epochs, one minibatch), each a step of the clipped
+4. `epochs` passes over the batch in `num_minibatches` minibatches, the
+   batch shuffled before each pass when there are several (suggestion 3:
+   few epochs, one minibatch), each a step of the clipped
    surrogate (suggestion 4: clip 0.2) with an entropy bonus on the actor and
    the clipped Huber value loss on the critic, separate Adam optimisers and
    gradient-norm clips, as in the reference. Advantages are normalised over
@@ -658,8 +659,14 @@ class MAPPO:
         n = data.action.shape[0]  # samples, or chunks when recurrent
 
         def epoch(carry, k):
-            perm = jax.random.permutation(k, n)
-            mbs = jax.tree.map(lambda x: x[perm].reshape((c.num_minibatches, -1) + x.shape[1:]), data)
+            # One minibatch is the whole batch, whose mean loss no order changes: no shuffle. Its
+            # sort and gather took 10% of MAPPO's training time at the defaults (benchmarks/RESULTS.md).
+            if c.num_minibatches == 1:
+                shuffled = data
+            else:
+                perm = jax.random.permutation(k, n)
+                shuffled = jax.tree.map(lambda x: x[perm], data)
+            mbs = jax.tree.map(lambda x: x.reshape((c.num_minibatches, -1) + x.shape[1:]), shuffled)
             return jax.lax.scan(self._minibatch_step, carry, mbs)
 
         (params, opt), metrics = jax.lax.scan(epoch, (params, runner.opt), jax.random.split(k_epochs, c.epochs))

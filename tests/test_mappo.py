@@ -307,7 +307,10 @@ def test_mappo_learns_navigation_2(tmp_path, seeds):
     uniform random policy (0) and the scripted controller (1) on the same
     episodes. Pass: mean normalised score over seeds >= 0.4. Measured at LEARN_CONFIG
     (2026-12-21, the two seed sets and IPPO's in 997 s of pytest, beside a training run):
-    seeds 0-4 mean 0.461 (worst 0.422); second set mean 0.429 (worst 0.328)."""
+    seeds 0-4 mean 0.461 (worst 0.422); second set mean 0.429 (worst 0.328). Again once the
+    epochs stopped shuffling their one minibatch (the same mean loss, summed in another
+    order, so other trajectories; 2026-12-21, 1220 s of pytest for the four runs, beside
+    benchmarks): 0.451 (worst 0.394) and 0.445 (worst 0.367)."""
     out = learning.train_and_score("mappo", LEARN_CONFIG, "navigation-2", 200_000, seeds, tmp_path)
     assert out["normalised_score"].mean() >= 0.4, out
 
@@ -323,6 +326,7 @@ def test_ippo_learns_navigation_2(tmp_path, seeds):
     """MAPPO's learning test for IPPO (each value function sees its agent's own observation
     only), on the same seed sets, budget and episodes. Pass: mean normalised score >= 0.4.
     Measured at LEARN_IPPO (2026-12-21): seeds 0-4 mean 0.543 (worst 0.522), second set 0.503
-    (worst 0.371), above MAPPO's 0.461 and 0.429 at its own best point."""
+    (worst 0.371), above MAPPO's 0.461 and 0.429 at its own best point; without the shuffle
+    of one minibatch (as MAPPO's above) 0.535 (worst 0.453) and 0.521 (worst 0.434)."""
     out = learning.train_and_score("ippo", LEARN_IPPO, "navigation-2", 200_000, seeds, tmp_path)
     assert out["normalised_score"].mean() >= 0.4, out
