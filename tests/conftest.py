@@ -17,6 +17,8 @@ default, as training does.
 
 import os
 
+import pytest
+
 FAST_COMPILE_FLAGS = "--xla_backend_optimization_level=0 --xla_llvm_disable_expensive_passes=true"
 
 
@@ -27,3 +29,15 @@ def pytest_configure(config):
     selects_slow = "slow" in (config.getoption("markexpr") or "").replace("not slow", "")
     if "xla_backend_optimization_level" not in flags and not selects_slow:
         os.environ["XLA_FLAGS"] = f"{flags} {FAST_COMPILE_FLAGS}".strip()
+
+
+def pytest_collection_modifyitems(config, items):
+    # `--dist loadgroup` sends ungrouped tests to the workers one by one, so a
+    # module-scoped fixture (a compiled learner, a trained run) was built once
+    # on each worker that got one of its module's tests. Each module is one
+    # group unless its tests name another (the golden replays' two modules).
+    # The suite's CPU time fell from 26 to 19 minutes (wall 15.1 to 11.4 on
+    # the 2-core machine, 2026-12-21).
+    for item in items:
+        if item.get_closest_marker("xdist_group") is None:
+            item.add_marker(pytest.mark.xdist_group(item.module.__name__))
