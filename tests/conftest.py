@@ -38,6 +38,8 @@ def pytest_collection_modifyitems(config, items):
     # group unless its tests name another (the golden replays' two modules).
     # The suite's CPU time fell from 26 to 19 minutes (wall 15.1 to 11.4 on
     # the 2-core machine, 2026-12-21).
+    if not config.pluginmanager.hasplugin("xdist"):  # `-p no:xdist`: the mark is unknown there
+        return
     for item in items:
         if item.get_closest_marker("xdist_group") is None:
             item.add_marker(pytest.mark.xdist_group(item.module.__name__))

@@ -317,3 +317,23 @@ def test_coma_learns_navigation_2(tmp_path, seeds):
     Strict xfail: once COMA passes 0.4 here, this marker must go."""
     out = learning.train_and_score("coma", LEARN, "navigation-2", 200_000, seeds, tmp_path)
     assert out["normalised_score"].mean() >= 0.4, out
+
+
+@pytest.mark.slow
+@learning.BOTH_SEED_SETS
+def test_coma_learns_navigation_2_at_600k(tmp_path, seeds):
+    """The test above at three times its budget: COMA does learn navigation-2, more slowly
+    than the 200k steps of navigation-2's learning tests allow. Pass: mean normalised score
+    >= 0.4, the same mark.
+
+    The curve, at LEARN on the test's measure (64 fresh episodes per seed), one train.py
+    run per seed set resumed at each budget (2026-12-21, 93-150 s per 200k steps, alone):
+    seeds 0-4 0.367 / 0.410 / 0.501 / 0.561 at 200k / 400k / 600k / 800k (worst seed 0.291 /
+    0.299 / 0.463 / 0.504); second set 0.383 / 0.391 / 0.451 / 0.518 (worst 0.299 / 0.323 /
+    0.318 / 0.397). The budget, 600k, was read off seeds 0-4's curve: the first point that
+    clears 0.4 by more than the 0.05 that float rounding alone moves such a score
+    (tests/test_mappo_recurrent.py), before any of the second set's scores had been seen.
+    This test on both sets (16:07-16:22 UTC, 895 s of pytest, train.py 453 s and 415 s):
+    0.501 (worst 0.463) and 0.451 (worst 0.318), the curve's figures to the digit."""
+    out = learning.train_and_score("coma", LEARN, "navigation-2", 600_000, seeds, tmp_path)
+    assert out["normalised_score"].mean() >= 0.4, out
