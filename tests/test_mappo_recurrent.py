@@ -228,13 +228,13 @@ def test_train_py_resume_gives_the_same_run(tmp_path, monkeypatch):
 LEARN_RECURRENT = dataclasses.replace(LEARN_CONFIG, recurrent=True)
 
 
-# Strict xfail on seeds 0-4 alone: that is where it fails now, and the marker must go (or move)
-# when it passes there (or fails on the second set).
+# Strict xfail on both sets, as measured last; the marker must go (or become a set's alone) when
+# either passes.
 _AT_THE_THRESHOLD = pytest.mark.xfail(
     strict=True,
     raises=AssertionError,
-    reason="measured 2026-12-21, once the epochs stopped shuffling their one minibatch: mean "
-    "normalised score 0.373 on seeds 0-4 (0.419 before, the same loss in another summation order): < 0.4",
+    reason="measured 2026-12-21 16:25-16:47 UTC on that day's second host: mean normalised score 0.391 "
+    "(seeds 0-4) and 0.392 (second set) at 200k steps: < 0.4; the test at 400k passes",
 )
 
 
@@ -243,7 +243,7 @@ _AT_THE_THRESHOLD = pytest.mark.xfail(
     "seeds",
     [
         pytest.param(learning.SEEDS, id="seeds-0-4", marks=_AT_THE_THRESHOLD),
-        pytest.param(learning.SECOND_SEEDS, id="second-seeds"),
+        pytest.param(learning.SECOND_SEEDS, id="second-seeds", marks=_AT_THE_THRESHOLD),
     ],
 )
 def test_recurrent_mappo_learns_navigation_2(tmp_path, seeds):
@@ -260,10 +260,32 @@ def test_recurrent_mappo_learns_navigation_2(tmp_path, seeds):
     838 s for both sets): seeds 0-4 0.373 (worst 0.329), second set 0.408 (worst 0.353). The
     threshold lies inside what rounding alone moves this learner by: it does not hold 0.4 on
     both sets, and seeds 0-4 are a strict xfail (the feed-forward test moved by 0.01 to 0.02).
+    On a new host the same day, the same code and libraries (16:25-16:47 UTC, train.py through
+    the body of the 400k test's curve below, 345 s and 435 s): seeds 0-4 0.391 (worst 0.333),
+    second set 0.392 (worst 0.282), both below, where COMA's learning test reproduced its
+    figures to the digit on that host: both sets are strict xfails since. At 400k it passes
+    (test_recurrent_mappo_learns_navigation_2_at_400k).
     At the feed-forward test's earlier setting (lr 7e-4, 16 x 25 steps, 15 epochs) it stayed
     below, 0.337 and 0.340 (2026-12-14 and 18), and was a strict xfail until this run.
     navigation-2's observation is the whole state the robot needs, so the GRU has nothing to
     remember and costs sample efficiency here; the recurrent option is for partially
     observable tasks."""
     out = learning.train_and_score("mappo", LEARN_RECURRENT, "navigation-2", 200_000, seeds, tmp_path)
+    assert out["normalised_score"].mean() >= 0.4, out
+
+
+@pytest.mark.slow
+@learning.BOTH_SEED_SETS
+def test_recurrent_mappo_learns_navigation_2_at_400k(tmp_path, seeds):
+    """The test above at twice its budget. Pass: mean normalised score >= 0.4, the same mark.
+
+    The curve, at LEARN_RECURRENT on the test's measure (64 fresh episodes per seed), one
+    train.py run per seed set resumed at 400k (2026-12-21 16:25-16:54 UTC, beside the default
+    suite in a fresh venv): seeds 0-4 0.391 / 0.502 at 200k / 400k (worst seed 0.333 /
+    0.386); second set 0.392 / 0.482 (worst 0.282 / 0.341). The budget, 400k, was read off
+    seeds 0-4's curve, as COMA's 600k was (tests/test_coma.py), before any of the second
+    set's scores had been seen. This test on both sets (16:58-17:15 UTC, alone, 1041 s of
+    pytest, train.py 522 s and 498 s): 0.502 (worst 0.386) and 0.482 (worst 0.341), the
+    curve's figures to the digit."""
+    out = learning.train_and_score("mappo", LEARN_RECURRENT, "navigation-2", 400_000, seeds, tmp_path)
     assert out["normalised_score"].mean() >= 0.4, out
