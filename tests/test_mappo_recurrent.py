@@ -228,24 +228,14 @@ def test_train_py_resume_gives_the_same_run(tmp_path, monkeypatch):
 LEARN_RECURRENT = dataclasses.replace(LEARN_CONFIG, recurrent=True)
 
 
-# Strict xfail on both sets, as measured last; the marker must go (or become a set's alone) when
-# either passes.
-_AT_THE_THRESHOLD = pytest.mark.xfail(
+@pytest.mark.slow
+@pytest.mark.xfail(
     strict=True,
     raises=AssertionError,
     reason="measured 2026-12-21 16:25-16:47 UTC on that day's second host: mean normalised score 0.391 "
     "(seeds 0-4) and 0.392 (second set) at 200k steps: < 0.4; the test at 400k passes",
 )
-
-
-@pytest.mark.slow
-@pytest.mark.parametrize(
-    "seeds",
-    [
-        pytest.param(learning.SEEDS, id="seeds-0-4", marks=_AT_THE_THRESHOLD),
-        pytest.param(learning.SECOND_SEEDS, id="second-seeds", marks=_AT_THE_THRESHOLD),
-    ],
-)
+@learning.BOTH_SEED_SETS
 def test_recurrent_mappo_learns_navigation_2(tmp_path, seeds):
     """Each seed set (tests/learning.py) vmapped in one train.py run, 200k env steps per
     seed, recurrent actor and critic; each seed's greedy policy scored on 64 fresh episodes
