@@ -85,11 +85,15 @@ class RecurrentQ(nn.Module):
         return h, nn.Dense(self.out)(h)
 
 
-def reset_where(h: jnp.ndarray, first: jnp.ndarray) -> jnp.ndarray:
-    """Zeroes the recurrent state `h [*batch, ...]` where `first [*batch]`
-    (bool) marks an episode's first step."""
-    first = first.reshape(first.shape + (1,) * (h.ndim - first.ndim))
-    return jnp.where(first, jnp.zeros_like(h), h)
+def reset_where(h, first: jnp.ndarray):
+    """Zeroes the recurrent state `h` (an array `[*batch, ...]` or a pytree
+    of them) where `first [*batch]` (bool) marks an episode's first step."""
+
+    def reset(x):
+        f = first.reshape(first.shape + (1,) * (x.ndim - first.ndim))
+        return jnp.where(f, jnp.zeros_like(x), x)
+
+    return jax.tree.map(reset, h)
 
 
 def unroll(step, h0: jnp.ndarray, x: jnp.ndarray, next_x: jnp.ndarray, first: jnp.ndarray):

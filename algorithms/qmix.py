@@ -34,8 +34,7 @@ step is a real env step (the envs auto-reset, so chunks need no padding);
 an episode start inside a chunk zeroes the state there, `terminated` cuts
 the bootstrap, and a truncated step bootstraps from its pre-reset
 observation and state, the utilities read by the GRU state of its own
-episode. R-PS (`algorithms/rps.py`) has no recurrent agents: it rejects
-`recurrent`.
+episode. R-PS (`algorithms/rps.py`) trains its recurrent heads the same way.
 """
 
 from __future__ import annotations
@@ -119,10 +118,8 @@ class Config:
     enough that the state stored at a chunk's start is rarely stale."""
 
 
-def validate(config: Config, env, allow_recurrent: bool = False) -> None:
-    """Raises ValueError naming the first bad field. `allow_recurrent`: the
-    learner has recurrent agents (QMIX does; R-PS, which calls this with its
-    own Config, does not)."""
+def validate(config: Config, env) -> None:
+    """Raises ValueError naming the first bad field (R-PS's Config too)."""
     counts = ("num_envs", "rollout_len", "updates_per_iteration", "buffer_size", "batch_size", "rnn_hidden", "seq_len")
     for name in counts:
         if getattr(config, name) < 1:
@@ -135,8 +132,6 @@ def validate(config: Config, env, allow_recurrent: bool = False) -> None:
     if config.batch_size > config.buffer_size:
         raise ValueError(f"batch_size ({config.batch_size}) must not exceed buffer_size ({config.buffer_size})")
     if config.recurrent:
-        if not allow_recurrent:
-            raise ValueError(f"recurrent: {type(config).__module__} has no recurrent agents; recurrent must be False")
         if config.batch_size < config.seq_len:
             raise ValueError(
                 f"batch_size ({config.batch_size}) must be >= seq_len ({config.seq_len}) with recurrent "
@@ -257,7 +252,7 @@ class Runner:
 
 class QMIX:
     def __init__(self, config: Config, env):
-        validate(config, env, allow_recurrent=True)
+        validate(config, env)
         self.config = config
         self.env = env
         self.benv = batched(env, config.num_envs)

@@ -32,6 +32,21 @@ monotonic mixer on the global state):
 - Intrinsic reward (eq. 14): `r^I = mean_i ||o'_i - o'_hat_i||`, the decoder's
   prediction error, added as `alpha r^I` to the team reward in the TD target (eq. 15).
 - Loss (eq. 16): `L_TD + vae_coef L_vae + l1_coef L1`, one Adam step over all parameters.
+
+With `recurrent` (eq. 13 writes both utilities on the observation history
+h_i), every role head and every individual head is a recurrent network
+(`networks.RecurrentQ`: Dense -> GRUCell -> Dense, the role heads
+`rnn_hidden` wide, the individual heads `individual_hidden`'s one width),
+each with its own GRU state per agent, zeroed where an episode starts.
+Replay, unrolling and the TD target are recurrent QMIX's
+(`algorithms/qmix.py`): chunks of `seq_len` team steps with the GRU states
+that entered each chunk, both utility networks unrolled from them, the
+TD error mixed at every step; the VAE, the intrinsic reward and the L1
+penalty are taken at every step of the chunks, and the KL's per-transition
+weight counts the transitions the chunks hold. An agent whose role changes
+at a re-assignment carries its role-head GRU state into the new head, as
+a stored state carries over a parameter update; at the first assignment
+every role head is a copy of the pre-trained one, so nothing changes then.
 """
 
 from __future__ import annotations
@@ -44,7 +59,7 @@ import jax.numpy as jnp
 import optax
 from flax import struct
 
-from algorithms import kmeans, mixers, qmix, replay
+from algorithms import kmeans, mixers, networks, qmix, replay
 from algorithms.networks import MLP
 from algorithms.qmix import Transition, agent_ids, team_reward
 from mamujoco_tasks.wrappers import batched
@@ -101,6 +116,11 @@ class Config(qmix.Config):
 
 def validate(config: Config, env) -> None:
     qmix.validate(config, env)
+    if config.recurrent and len(config.individual_hidden) != 1:
+        raise ValueError(
+            "individual_hidden: with recurrent the individual heads are Dense -> GRU -> Dense of one width, "
+            f"so it must hold exactly one width, got {config.individual_hidden}"
+        )
     a = env.num_agents
     if config.num_roles is not None and not 1 <= config.num_roles <= a:
         raise ValueError(f"num_roles must be in 1..{a} (the number of agents) or None, got {config.num_roles}")
@@ -235,6 +255,7 @@ class Runner:
     assigned: jax.Array  # [] bool: roles have been assigned once
     last_assign: jax.Array  # [] int32 iteration of the last assignment
     num_roles: jax.Array  # [] int32 K in use
+    hidden: object = None  # recurrent: {"role", "individual"} GRU states [num_envs, A, width]; None otherwise
 
 
 class RPS:
@@ -246,8 +267,13 @@ class RPS:
         a = self.num_agents = env.num_agents
         self.steps_per_iteration = config.rollout_len * config.num_envs
         self.num_heads = config.num_roles or min(config.max_roles, a - 1)
-        self.role_net = MLP(features=config.hidden, out=env.action_size)
-        self.individual_net = MLP(features=config.individual_hidden, out=env.action_size)
+        if config.recurrent:
+            self.role_net = networks.RecurrentQ(hidden=config.rnn_hidden, out=env.action_size)
+            self.individual_net = networks.RecurrentQ(hidden=config.individual_hidden[0], out=env.action_size)
+        else:
+            self.role_net = MLP(features=config.hidden, out=env.action_size)
+            self.individual_net = MLP(features=config.individual_hidden, out=env.action_size)
+        self.chunks_per_batch = config.batch_size // config.seq_len  # with recurrent
         self.mixer = mixers.QMixer(embed_dim=config.mixer_embed, hyper_hidden=config.mixer_hyper_hidden)
         self.vae = RoleVAE(config.vae_hidden, config.latent_dim, env.observation_size, env.action_size)
         self.optimizer = optax.chain(optax.clip_by_global_norm(config.max_grad_norm), optax.adam(config.lr))
@@ -263,32 +289,80 @@ class RPS:
         q_ind = per_agent(self.individual_net)(p.agent.individual, obs) * p.individual_on
         return q_shared + q_ind, q_ind
 
+    def agent_step(self, p: PolicyParams, h: dict, obs: jax.Array) -> tuple[dict, tuple[jax.Array, jax.Array]]:
+        """Recurrent: `h` {"role", "individual"}, each `[..., A, width]`, and
+        `obs [..., A, O]` -> `(h', (Q_i, Q^I_i))`, the utilities `[..., A, num_actions]`."""
+        a = self.num_agents
+        role_params = jax.tree.map(lambda x: x[p.roles], p.agent.role)
+        x_shared = jnp.concatenate([obs, agent_ids(a, obs.shape[:-2])], axis=-1)
+        per_agent = lambda net: jax.vmap(net.apply, in_axes=(0, -2, -2), out_axes=(-2, -2))
+        h_role, q_shared = per_agent(self.role_net)(role_params, h["role"], x_shared)
+        h_ind, q_ind = per_agent(self.individual_net)(p.agent.individual, h["individual"], obs)
+        q_ind = q_ind * p.individual_on
+        return {"role": h_role, "individual": h_ind}, (q_shared + q_ind, q_ind)
+
+    def zero_hidden(self, batch_shape: tuple[int, ...] = ()) -> dict:
+        """Recurrent: the GRU states of an episode's start, `[*batch_shape, A, width]` each."""
+        a, cfg = self.num_agents, self.config
+        return {
+            "role": jnp.zeros(batch_shape + (a, cfg.rnn_hidden)),
+            "individual": jnp.zeros(batch_shape + (a, cfg.individual_hidden[0])),
+        }
+
+    def unroll_agent(self, p: PolicyParams, chunk: replay.SequenceStep, h0: dict):
+        """Recurrent: `((q, q_ind), (q_next, q_ind_next))`, each `[B, T, A,
+        num_actions]`, over chunks `[B, T, ...]` from their start states `h0`
+        (`networks.unroll`)."""
+        time_major = jax.tree.map(lambda x: jnp.swapaxes(x, 0, 1), chunk)
+        tr = time_major.transition
+        step = lambda h, obs: self.agent_step(p, h, obs)
+        out = networks.unroll(step, h0, tr.obs, tr.next_obs, time_major.first)
+        return jax.tree.map(lambda x: jnp.swapaxes(x, 0, 1), out)
+
     def _policy(self, params: Params, runner: Runner) -> PolicyParams:
         return PolicyParams(params.agent, runner.roles, runner.assigned.astype(jnp.float32))
 
     def loss(self, params: Params, target: Params, runner: Runner, batch: Transition, key: jax.Array):
+        online, tgt = self._policy(params, runner), self._policy(target, runner)
+        q, q_ind = self.agent_q(online, batch.obs)
+        next_online = self.agent_q(online, batch.next_obs)[0]
+        next_target = self.agent_q(tgt, batch.next_obs)[0]
+        n = jnp.maximum(runner.buffer.size, 1)
+        return self._loss_terms(params, target, batch, q, q_ind, next_online, next_target, key, n)
+
+    def sequence_loss(self, params: Params, target: Params, runner: Runner, chunk: replay.SequenceStep, h0, key):
+        """Recurrent: eq. 16 at every step of chunks `[B, T, ...]`, both
+        utility networks unrolled from the stored states `h0`."""
+        online, tgt = self._policy(params, runner), self._policy(target, runner)
+        (q, q_ind), (next_online, _) = self.unroll_agent(online, chunk, h0)
+        _, (next_target, _) = self.unroll_agent(tgt, chunk, h0)
+        n = jnp.maximum(runner.buffer.size, 1) * self.config.seq_len
+        return self._loss_terms(params, target, chunk.transition, q, q_ind, next_online, next_target, key, n)
+
+    def _loss_terms(self, params: Params, target: Params, batch: Transition, q, q_ind, next_online, next_q, key, n):
+        """Eq. 16 from the utilities at `batch.obs` (`q`, its individual part
+        `q_ind`) and at `batch.next_obs` (`next_online`, target `next_q`); `n` the transitions
+        per agent in the replay. Any leading batch axes."""
         cfg = self.config
         a = self.num_agents
-        online, tgt = self._policy(params, runner), self._policy(target, runner)
         # VAE (eqs. 11-12): z sampled per transition and agent by reparameterisation.
         mu, log_std = self.vae.apply(params.vae, jnp.eye(a), method=RoleVAE.encode)
         eps = jax.random.normal(key, batch.obs.shape[:-1] + mu.shape[-1:])
         z = mu + jnp.exp(log_std) * eps
         pred_obs, pred_rew = self.vae.apply(params.vae, z, batch.obs, batch.action, method=RoleVAE.decode)
         # The per-agent KL spread over the agent's n transitions in the replay (module docstring).
-        kl_weight = cfg.kl_weight / jnp.maximum(runner.buffer.size, 1).astype(jnp.float32)
+        kl_weight = cfg.kl_weight / n.astype(jnp.float32)
         l_vae, recon, kl = vae_loss(pred_obs, pred_rew, batch.next_obs, batch.reward, mu, log_std, kl_weight)
         r_int = jax.lax.stop_gradient(intrinsic_reward(pred_obs, batch.next_obs))
         # TD (eq. 15) on the QMIX backbone, with the intrinsic reward.
-        q, q_ind = self.agent_q(online, batch.obs)
         chosen = jnp.take_along_axis(q, batch.action[..., None], axis=-1)[..., 0]
         q_tot = self.mixer.apply(params.mixer, chosen, batch.state)
         y = mixers.double_q_target(
             cfg.reward_scale * team_reward(batch.reward) + cfg.alpha * r_int,
             batch.terminated,
             cfg.gamma,
-            self.agent_q(online, batch.next_obs)[0],
-            self.agent_q(tgt, batch.next_obs)[0],
+            next_online,
+            next_q,
             lambda qs: self.mixer.apply(target.mixer, qs, batch.next_state),
         )
         l_td = jnp.mean((q_tot - jax.lax.stop_gradient(y)) ** 2)
@@ -337,10 +411,18 @@ class RPS:
         cfg = self.config
         k_role, k_ind, k_mixer, k_vae, k_env, key = jax.random.split(key, 6)
         a, o, s = self.num_agents, self.env.observation_size, self.env.global_state_size
-        role = jax.vmap(lambda k: self.role_net.init(k, jnp.zeros((o + a,))))(jax.random.split(k_role, self.num_heads))
-        individual = jax.vmap(lambda k: self.individual_net.init(k, jnp.zeros((o,))))(jax.random.split(k_ind, a))
+        if cfg.recurrent:
+            h = self.zero_hidden()
+            role_init = lambda k: self.role_net.init(k, h["role"][0], jnp.zeros((o + a,)))
+            ind_init = lambda k: self.individual_net.init(k, h["individual"][0], jnp.zeros((o,)))
+            last = "Dense_1"  # RecurrentQ: Dense_0 -> GRUCell_0 -> Dense_1
+        else:
+            role_init = lambda k: self.role_net.init(k, jnp.zeros((o + a,)))
+            ind_init = lambda k: self.individual_net.init(k, jnp.zeros((o,)))
+            last = f"Dense_{len(cfg.individual_hidden)}"
+        role = jax.vmap(role_init)(jax.random.split(k_role, self.num_heads))
+        individual = jax.vmap(ind_init)(jax.random.split(k_ind, a))
         # Individual heads output zero at first: Q^I grows from nothing once roles exist.
-        last = f"Dense_{len(cfg.individual_hidden)}"
         individual["params"][last] = jax.tree.map(jnp.zeros_like, individual["params"][last])
         params = Params(
             agent=AgentParams(role=role, individual=individual),
@@ -348,12 +430,19 @@ class RPS:
             vae=self.vae.init(k_vae, jnp.eye(a), jnp.zeros((a, o)), jnp.zeros((a,), jnp.int32)),
         )
         example = Transition.zeros(a, o, s)
+        if cfg.recurrent:
+            step = replay.SequenceStep(transition=example, first=jnp.zeros((), bool))
+            chunks = cfg.buffer_size // cfg.seq_len
+            buffer = replay.sequence_init(step, self.zero_hidden(), chunks, cfg.seq_len, cfg.num_envs)
+            hidden = self.zero_hidden((cfg.num_envs,))
+        else:
+            buffer, hidden = replay.init(example, cfg.buffer_size), None
         z = jnp.zeros((), jnp.int32)
         return Runner(
             params=params,
             target=params,
             opt_state=self.optimizer.init(params),
-            buffer=replay.init(example, cfg.buffer_size),
+            buffer=buffer,
             env_state=self.benv.reset(k_env),
             key=key,
             step=z,
@@ -363,13 +452,19 @@ class RPS:
             assigned=jnp.array(False),
             last_assign=z,
             num_roles=jnp.ones((), jnp.int32),
+            hidden=hidden,
         )
 
     def _update(self, runner: Runner, key: jax.Array) -> tuple[Runner, dict]:
         cfg = self.config
         k_batch, k_vae = jax.random.split(key)
-        batch = replay.sample(runner.buffer, k_batch, cfg.batch_size)
-        grads, metrics = jax.grad(self.loss, has_aux=True)(runner.params, runner.target, runner, batch, k_vae)
+        if cfg.recurrent:
+            chunk, h0 = replay.sequence_sample(runner.buffer, k_batch, self.chunks_per_batch)
+            loss = lambda p: self.sequence_loss(p, runner.target, runner, chunk, h0, k_vae)
+        else:
+            batch = replay.sample(runner.buffer, k_batch, cfg.batch_size)
+            loss = lambda p: self.loss(p, runner.target, runner, batch, k_vae)
+        grads, metrics = jax.grad(loss, has_aux=True)(runner.params)
         updates, opt_state = self.optimizer.update(grads, runner.opt_state, runner.params)
         params = optax.apply_updates(runner.params, updates)
         n = runner.updates + 1
@@ -394,23 +489,44 @@ class RPS:
         epsilon = mixers.linear_epsilon(runner.step, cfg.eps_start, cfg.eps_end, cfg.eps_decay_steps)
         policy_params = self._policy(runner.params, runner)
 
-        def policy(obs, k):
-            return mixers.epsilon_greedy(k, self.agent_q(policy_params, obs)[0], epsilon)
+        if cfg.recurrent:
+            runner = self._collect_recurrent(runner, policy_params, k_collect, epsilon)
+            ready = lambda r: (r.step >= cfg.learning_starts) & (r.buffer.size >= self.chunks_per_batch)
+        else:
 
-        env_state, traj = qmix.collect(self.benv, runner.env_state, k_collect, policy, cfg.rollout_len)
-        runner = runner.replace(
-            env_state=env_state,
-            buffer=replay.add_batch(runner.buffer, traj),
-            key=key,
-            step=runner.step + self.steps_per_iteration,
-        )
-        runner, metrics = qmix.update_phase(self._update, runner, k_update, cfg)
+            def policy(obs, k):
+                return mixers.epsilon_greedy(k, self.agent_q(policy_params, obs)[0], epsilon)
+
+            env_state, traj = qmix.collect(self.benv, runner.env_state, k_collect, policy, cfg.rollout_len)
+            runner = runner.replace(env_state=env_state, buffer=replay.add_batch(runner.buffer, traj))
+            ready = None
+        runner = runner.replace(key=key, step=runner.step + self.steps_per_iteration)
+        runner, metrics = qmix.update_phase(self._update, runner, k_update, cfg, ready)
         runner = runner.replace(iteration=runner.iteration + 1)
-        metrics.update(qmix.episode_metrics(env_state))
+        metrics.update(qmix.episode_metrics(runner.env_state))
         metrics["train/epsilon"] = epsilon
         metrics["roles/num_roles"] = runner.num_roles.astype(jnp.float32)
         metrics["roles/changed"] = (runner.roles != prev_roles).sum().astype(jnp.float32)
         return runner, metrics
+
+    def _collect_recurrent(self, runner: Runner, policy_params: PolicyParams, key: jax.Array, epsilon) -> Runner:
+        """`rollout_len` epsilon-greedy steps of the recurrent agents in every
+        env, each step written to the sequence buffer with the GRU states
+        that entered it (recurrent QMIX's collection)."""
+
+        def step(carry, k):
+            env_state, hidden, buffer = carry
+            first = env_state.step_count == 0  # [E]: these obs open an episode
+            h = networks.reset_where(hidden, first)
+            hidden, (q, _) = self.agent_step(policy_params, h, env_state.obs)
+            nxt, tr = qmix.env_step(self.benv, env_state, mixers.epsilon_greedy(k, q, epsilon))
+            buffer = replay.sequence_add(buffer, replay.SequenceStep(transition=tr, first=first), h)
+            return (nxt, hidden, buffer), None
+
+        carry = (runner.env_state, runner.hidden, runner.buffer)
+        keys = jax.random.split(key, self.config.rollout_len)
+        (env_state, hidden, buffer), _ = jax.lax.scan(step, carry, keys)
+        return runner.replace(env_state=env_state, hidden=hidden, buffer=buffer)
 
     def policy_params(self, runner: Runner) -> PolicyParams:
         return self._policy(runner.params, runner)
@@ -423,10 +539,17 @@ class RPS:
         return runner.roles
 
     def policy_init(self, params, env_state, key):
-        return {}
+        """`{}`, or with `recurrent` `{"hidden": zero_hidden()}`."""
+        return {"hidden": self.zero_hidden()} if self.config.recurrent else {}
 
     def act(self, params: PolicyParams, carry, env_state, key, greedy: bool):
-        q, _ = self.agent_q(params, env_state.obs)
+        if self.config.recurrent:
+            # Zeroed where an episode starts, so the carry may run on through auto-resets.
+            h = networks.reset_where(carry["hidden"], env_state.step_count == 0)
+            h, (q, _) = self.agent_step(params, h, env_state.obs)
+            carry = {"hidden": h}
+        else:
+            q, _ = self.agent_q(params, env_state.obs)
         eps = 0.0 if greedy else self.config.eps_end
         return mixers.epsilon_greedy(key, q, eps), carry
 

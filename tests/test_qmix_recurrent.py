@@ -1,9 +1,9 @@
 """Recurrent QMIX (`qmix.Config(recurrent=True)`): the chunk loss equals a
 plain loop of per-step losses on random data, the runner's chunks (global
 states, episode starts, the stored GRU states) vmapped over seeds, a smoke
-run, `act` threading its carry, config checks (R-PS rejects `recurrent`),
-and a learning test (slow). The sequence buffer and `networks.unroll` are
-tested on hand-made data in test_iql_recurrent.py."""
+run, `act` threading its carry, config checks, and a learning test (slow).
+The sequence buffer and `networks.unroll` are tested on hand-made data in
+test_iql_recurrent.py; recurrent R-PS in test_rps_recurrent.py."""
 
 import dataclasses
 
@@ -14,7 +14,7 @@ import pytest
 
 import learning
 import runs
-from algorithms import common, qmix, replay, rps
+from algorithms import common, qmix, replay
 from mamujoco_tasks import make
 
 TINY = qmix.Config(
@@ -170,11 +170,9 @@ def test_recurrent_config_errors(env, override, field):
         qmix.make_learner(dataclasses.replace(TINY, **override), env)
 
 
-def test_rps_rejects_recurrent_and_defaults_stay_feed_forward(env):
-    with pytest.raises(ValueError, match="recurrent"):
-        rps.make_learner(rps.Config(recurrent=True, num_roles=2), env)
-    for c in (qmix.Config(), rps.Config()):
-        assert (c.recurrent, c.rnn_hidden, c.seq_len) == (False, 64, 8)
+def test_defaults_stay_feed_forward():
+    c = qmix.Config()
+    assert (c.recurrent, c.rnn_hidden, c.seq_len) == (False, 64, 8)
 
 
 # -- learning ----------------------------------------------------------------------
