@@ -1,7 +1,7 @@
 """How fast can an update-bound learner train on this machine at all? Each
 learner's gradient step against the machine's own matrix-product rate.
 
-    python benchmarks/update_limit.py                          # maac, qmix, rps on navigation-6, 5 seeds
+    python benchmarks/update_limit.py                          # maac, qmix, rps, hmaac on navigation-6, 5 seeds
     python benchmarks/update_limit.py --algos maac --tasks navigation-6 foraging-10
 
 Per (algo, task), at the learner's default `Config` with `--seeds` seeds
@@ -43,7 +43,7 @@ ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 @dataclasses.dataclass(frozen=True)
 class Args:
-    algos: tuple[str, ...] = ("maac", "qmix", "rps")
+    algos: tuple[str, ...] = ("maac", "qmix", "rps", "hmaac")
     """Learners to measure (those with an update step in experiments/update_time.py)."""
     tasks: tuple[str, ...] = ("navigation-6",)
     seeds: int = 5

@@ -58,10 +58,36 @@ def _maac(learner) -> tuple[Callable, int]:
     return step, learner.config.updates_per_iteration
 
 
+def _hmaac(learner) -> tuple[Callable, int]:
+    # HMaAC: one high-level and one low-level update, each on its own sampled
+    # batch, as one step of `iterate`'s two update scans (the high level's
+    # skipped with `flat`); iterate runs as many of each per iteration.
+    from algorithms import replay
+
+    cfg = learner.config
+    if not cfg.flat and cfg.high_updates_per_iteration != cfg.updates_per_iteration:
+        raise ValueError(
+            "update time: hmaac's high_updates_per_iteration and updates_per_iteration differ "
+            f"({cfg.high_updates_per_iteration}, {cfg.updates_per_iteration}); one step times one of each"
+        )
+
+    def step(runner, key):
+        k_hs, k_hu, k_ls = jax.random.split(key, 3)
+        params, opt = runner.params, runner.opt
+        if not cfg.flat:
+            batch = replay.sample(runner.high_buffer, k_hs, cfg.batch_size)
+            params, opt, _ = learner._high_update(params, opt, batch, k_hu)
+        params, opt, metrics = learner._low_update(params, opt, replay.sample(runner.low_buffer, k_ls, cfg.batch_size))
+        return runner.replace(params=params, opt=opt), metrics
+
+    return step, cfg.updates_per_iteration
+
+
 UPDATE_STEPS: dict[str, Callable[[Any], tuple[Callable, int]]] = {
     "qmix": _qmix_family,
     "rps": _qmix_family,
     "maac": _maac,
+    "hmaac": _hmaac,
 }
 """algo -> (learner -> (update(runner, key) -> (runner, metrics), updates per iteration))."""
 

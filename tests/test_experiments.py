@@ -374,7 +374,7 @@ def test_tiny_preset_through_local_ray(tmp_path):
     assert refs[0]["task"] == "navigation-2-v1" and np.isfinite(refs[0]["random"])
 
 
-@pytest.mark.parametrize("algo", ["rps", "maac"])
+@pytest.mark.parametrize("algo", ["rps", "maac", "hmaac"])
 def test_update_time_is_a_positive_number(algo):
     import jax
 
