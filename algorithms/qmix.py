@@ -221,6 +221,25 @@ def collect(benv, env_state, key: jax.Array, policy: Callable, rollout_len: int)
     return env_state, jax.tree.map(lambda x: x.reshape((-1,) + x.shape[2:]), traj)
 
 
+def collect_recurrent(benv, agent_step: Callable, carry, key: jax.Array, epsilon, rollout_len: int):
+    """`rollout_len` epsilon-greedy steps of recurrent agents `agent_step(h,
+    obs [E, A, O]) -> (h', utilities [E, A, num_actions])` in every env of
+    `benv`, each step written to the sequence buffer with the GRU states that
+    entered it. `carry`: `(env_state, hidden, buffer)`, returned advanced."""
+
+    def step(carry, k):
+        env_state, hidden, buffer = carry
+        first = env_state.step_count == 0  # [E]: these obs open an episode
+        h = networks.reset_where(hidden, first)
+        hidden, q = agent_step(h, env_state.obs)
+        nxt, tr = env_step(benv, env_state, mixers.epsilon_greedy(k, q, epsilon))
+        buffer = replay.sequence_add(buffer, replay.SequenceStep(transition=tr, first=first), h)
+        return (nxt, hidden, buffer), None
+
+    carry, _ = jax.lax.scan(step, carry, jax.random.split(key, rollout_len))
+    return carry
+
+
 def episode_metrics(env_state) -> dict[str, jax.Array]:
     """Mean over the env batch of the last finished episode's return (summed
     over agents; 0 until an env finishes its first episode)."""
@@ -388,24 +407,10 @@ class QMIX:
         return runner, metrics
 
     def _collect_recurrent(self, runner: Runner, key: jax.Array, epsilon: jax.Array) -> Runner:
-        """`rollout_len` epsilon-greedy steps of the recurrent agents in every
-        env, each step written to the sequence buffer with the GRU states
-        that entered it."""
-        agent = runner.params.agent
-
-        def step(carry, k):
-            env_state, hidden, buffer = carry
-            first = env_state.step_count == 0  # [E]: these obs open an episode
-            h = networks.reset_where(hidden, first)
-            hidden, q = self.agent_step(agent, h, env_state.obs)
-            nxt, tr = env_step(self.benv, env_state, mixers.epsilon_greedy(k, q, epsilon))
-            buffer = replay.sequence_add(buffer, replay.SequenceStep(transition=tr, first=first), h)
-            return (nxt, hidden, buffer), None
-
+        step = lambda h, obs: self.agent_step(runner.params.agent, h, obs)
         carry = (runner.env_state, runner.hidden, runner.buffer)
-        keys = jax.random.split(key, self.config.rollout_len)
-        (env_state, hidden, buffer), _ = jax.lax.scan(step, carry, keys)
-        return runner.replace(env_state=env_state, hidden=hidden, buffer=buffer)
+        carry = collect_recurrent(self.benv, step, carry, key, epsilon, self.config.rollout_len)
+        return runner.replace(env_state=carry[0], hidden=carry[1], buffer=carry[2])
 
     def policy_params(self, runner: Runner):
         return runner.params.agent

@@ -510,23 +510,13 @@ class RPS:
         return runner, metrics
 
     def _collect_recurrent(self, runner: Runner, policy_params: PolicyParams, key: jax.Array, epsilon) -> Runner:
-        """`rollout_len` epsilon-greedy steps of the recurrent agents in every
-        env, each step written to the sequence buffer with the GRU states
-        that entered it (recurrent QMIX's collection)."""
-
-        def step(carry, k):
-            env_state, hidden, buffer = carry
-            first = env_state.step_count == 0  # [E]: these obs open an episode
-            h = networks.reset_where(hidden, first)
-            hidden, (q, _) = self.agent_step(policy_params, h, env_state.obs)
-            nxt, tr = qmix.env_step(self.benv, env_state, mixers.epsilon_greedy(k, q, epsilon))
-            buffer = replay.sequence_add(buffer, replay.SequenceStep(transition=tr, first=first), h)
-            return (nxt, hidden, buffer), None
+        def step(h, obs):
+            h, (q, _) = self.agent_step(policy_params, h, obs)
+            return h, q
 
         carry = (runner.env_state, runner.hidden, runner.buffer)
-        keys = jax.random.split(key, self.config.rollout_len)
-        (env_state, hidden, buffer), _ = jax.lax.scan(step, carry, keys)
-        return runner.replace(env_state=env_state, hidden=hidden, buffer=buffer)
+        carry = qmix.collect_recurrent(self.benv, step, carry, key, epsilon, self.config.rollout_len)
+        return runner.replace(env_state=carry[0], hidden=carry[1], buffer=carry[2])
 
     def policy_params(self, runner: Runner) -> PolicyParams:
         return self._policy(runner.params, runner)

@@ -19,7 +19,6 @@ from __future__ import annotations
 import dataclasses
 import os
 import sys
-import time
 
 import tyro
 
@@ -34,25 +33,13 @@ class Args:
     backend: str = "native"
 
 
-def _median_s(fn, args, trials: int) -> float:
-    import jax
-    import numpy as np
-
-    jax.block_until_ready(fn(*args))
-    times = []
-    for _ in range(trials):
-        t = time.perf_counter()
-        jax.block_until_ready(fn(*args))
-        times.append(time.perf_counter() - t)
-    return float(np.median(times))
-
-
 def main(a: Args) -> None:
     sys.path.insert(0, ROOT)
     import jax
     import jax.numpy as jnp
 
     from algorithms import common, hitmac
+    from experiments import update_time
     from mamujoco_tasks import registry, wrappers
 
     env = registry.make(a.task, backend=a.backend)
@@ -75,9 +62,9 @@ def main(a: Args) -> None:
         return state, state.reward.sum()
 
     bare = jax.jit(lambda s, k: jax.lax.scan(env_body, s, jax.random.split(k, steps))[1])
-    t_iterate = _median_s(jax.jit(jax.vmap(learner.iterate)), (runner,), a.trials)
-    t_rollout = _median_s(jax.jit(jax.vmap(rollout)), (runner,), a.trials)
-    t_env = _median_s(bare, (jax.jit(benv.reset)(jax.random.key(1)), jax.random.key(2)), a.trials)
+    t_iterate = update_time.median_time(jax.jit(jax.vmap(learner.iterate)), (runner,), a.trials)
+    t_rollout = update_time.median_time(jax.jit(jax.vmap(rollout)), (runner,), a.trials)
+    t_env = update_time.median_time(bare, (jax.jit(benv.reset)(jax.random.key(1)), jax.random.key(2)), a.trials)
     print(f"hitmac on {a.task}: {a.seeds} seeds x {cfg.num_envs} envs x {steps} env steps per iteration")
     print("| part | ms per iteration | share |")
     print("| --- | --- | --- |")

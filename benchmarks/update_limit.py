@@ -34,7 +34,6 @@ import dataclasses
 import math
 import os
 import sys
-import time
 
 import tyro
 
@@ -51,19 +50,6 @@ class Args:
     repeats: int = 10
     trials: int = 5
     backend: str = "native"
-
-
-def _median_s(fn, args, trials: int) -> float:
-    import jax
-    import numpy as np
-
-    jax.block_until_ready(fn(*args))
-    times = []
-    for _ in range(trials):
-        t = time.perf_counter()
-        jax.block_until_ready(fn(*args))
-        times.append(time.perf_counter() - t)
-    return float(np.median(times))
 
 
 def measure(algo: str, task: str, a: Args) -> dict:
@@ -87,13 +73,14 @@ def measure(algo: str, task: str, a: Args) -> dict:
     def scan(r, k):
         return jax.lax.scan(lambda c, kk: (step(c, jax.random.split(kk, a.seeds))[0], None), r, k)[0]
 
-    update_s = _median_s(jax.jit(scan), (runner, jax.random.split(jax.random.key(1), a.repeats)), a.trials)
+    scan_keys = jax.random.split(jax.random.key(1), a.repeats)
+    update_s = update_time.median_time(jax.jit(scan), (runner, scan_keys), a.trials)
     update_s /= a.repeats
 
     rows = learner.config.batch_size * env.num_agents * a.seeds
     x, w = jnp.ones((rows, 128)), jnp.ones((128, 128)) / 128
     prod = jax.jit(lambda x, w: jax.lax.fori_loop(0, a.repeats, lambda _, y: y @ w, x))
-    peak = 2.0 * rows * 128 * 128 * a.repeats / _median_s(prod, (x, w), a.trials)
+    peak = 2.0 * rows * 128 * 128 * a.repeats / update_time.median_time(prod, (x, w), a.trials)
 
     num_envs = learner.config.num_envs * a.seeds
     benv = wrappers.batched(env, num_envs)
@@ -106,7 +93,7 @@ def measure(algo: str, task: str, a: Args) -> dict:
 
     env_scan = jax.jit(lambda s, k: jax.lax.scan(env_body, s, jax.random.split(k, n_steps))[1])
     state = jax.jit(benv.reset)(jax.random.key(2))
-    env_sps = n_steps * num_envs / _median_s(env_scan, (state, jax.random.key(3)), a.trials)
+    env_sps = n_steps * num_envs / update_time.median_time(env_scan, (state, jax.random.key(3)), a.trials)
 
     updates_per_env_step = per_iteration / (learner.steps_per_iteration * a.seeds)  # all seeds' updates at once
     at_peak = flops / peak

@@ -98,7 +98,8 @@ PERIODIC_STEPS: dict[str, Callable[[Any], tuple[Callable, int]]] = {
 done every few iterations besides the gradient steps (R-PS's role assignment)."""
 
 
-def _median_time(fn: Callable, args: tuple, trials: int) -> float:
+def median_time(fn: Callable, args: tuple, trials: int) -> float:
+    """Median seconds of `trials` calls of `fn(*args)` after one compiling call."""
     jax.block_until_ready(fn(*args))  # compiles
     times = []
     for _ in range(trials):
@@ -121,11 +122,11 @@ def seconds_per_1000_steps(algo: str, learner, runner: Any, repeats: int = 20, t
         return jax.lax.scan(lambda c, k: update(c, k), r, keys)[0]
 
     keys = jax.random.split(jax.random.key(0), repeats)
-    t_update = _median_time(jax.jit(scan_updates), (runner, keys), trials) / repeats
+    t_update = median_time(jax.jit(scan_updates), (runner, keys), trials) / repeats
     per_iter = per_iteration * t_update
     if algo in PERIODIC_STEPS:
         step, every = PERIODIC_STEPS[algo](learner)
-        per_iter += _median_time(jax.jit(step), (runner,), trials) / every
+        per_iter += median_time(jax.jit(step), (runner,), trials) / every
     out = per_iter * 1000.0 / learner.steps_per_iteration
     if not math.isfinite(out) or out <= 0:
         raise RuntimeError(f"update time of {algo}: measured {out!r} s per 1000 env steps")
