@@ -39,8 +39,9 @@ def main(a: Args) -> None:
     import jax.numpy as jnp
 
     from algorithms import common, hitmac
+    from benchmarks import train_speed
     from experiments import update_time
-    from mamujoco_tasks import registry, wrappers
+    from mamujoco_tasks import registry
 
     env = registry.make(a.task, backend=a.backend)
     learner = hitmac.make_learner(hitmac.Config(), env)
@@ -52,19 +53,11 @@ def main(a: Args) -> None:
         decide = lambda c, k: learner._decision(r.params, c, k, jnp.array(False))
         return jax.lax.scan(decide, r.env_state, jax.random.split(k_roll, cfg.decisions_per_iteration))
 
-    num_envs = cfg.num_envs * a.seeds
-    benv = wrappers.batched(env, num_envs)
     steps = learner.steps_per_iteration // cfg.num_envs
-
-    def env_body(state, k):
-        actions = jax.random.randint(k, (num_envs, env.num_agents), 0, env.action_size, dtype=jnp.int32)
-        state = benv.step(state, actions)
-        return state, state.reward.sum()
-
-    bare = jax.jit(lambda s, k: jax.lax.scan(env_body, s, jax.random.split(k, steps))[1])
+    bare, bare_state = train_speed.bare_env_scan(env, cfg.num_envs * a.seeds, steps)
     t_iterate = update_time.median_time(jax.jit(jax.vmap(learner.iterate)), (runner,), a.trials)
     t_rollout = update_time.median_time(jax.jit(jax.vmap(rollout)), (runner,), a.trials)
-    t_env = update_time.median_time(bare, (jax.jit(benv.reset)(jax.random.key(1)), jax.random.key(2)), a.trials)
+    t_env = update_time.median_time(bare, (bare_state, jax.random.key(2)), a.trials)
     print(f"hitmac on {a.task}: {a.seeds} seeds x {cfg.num_envs} envs x {steps} env steps per iteration")
     print("| part | ms per iteration | share |")
     print("| --- | --- | --- |")

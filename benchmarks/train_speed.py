@@ -74,7 +74,7 @@ def measure(algo: str, task: str, a: Args) -> dict:
 
     import algorithms
     from algorithms import common
-    from mamujoco_tasks import registry, wrappers
+    from mamujoco_tasks import registry
 
     env = registry.make(task, backend=a.backend)
     module = algorithms.get(algo)
@@ -96,17 +96,8 @@ def measure(algo: str, task: str, a: Args) -> dict:
 
     # The bare env: the same number of env steps, at the same batch (all seeds'), random actions.
     num_envs *= a.seeds
-    benv = wrappers.batched(env, num_envs)
     steps = max(1, math.ceil(iters * spi * a.seeds / num_envs))
-    n_agents, n_actions = env.num_agents, env.action_size
-
-    def env_body(state, k):
-        actions = jax.random.randint(k, (num_envs, n_agents), 0, n_actions, dtype=jax.numpy.int32)
-        state = benv.step(state, actions)
-        return state, state.reward.sum()
-
-    env_scan = jax.jit(lambda s, k: jax.lax.scan(env_body, s, jax.random.split(k, steps)))
-    state = jax.jit(benv.reset)(jax.random.key(1))
+    env_scan, state = bare_env_scan(env, num_envs, steps)
     state, r = env_scan(state, jax.random.key(2))
     jax.block_until_ready(r)
 
@@ -136,6 +127,26 @@ def measure(algo: str, task: str, a: Args) -> dict:
         "peak_rss_mib": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
         "losses_finite": losses_finite,
     }
+
+
+def bare_env_scan(env, num_envs: int, steps: int):
+    """`(scan, state)`: a jitted `scan(state, key) -> (state, rewards [steps])`
+    of `steps` steps of `num_envs` auto-resetting envs (`wrappers.batched`,
+    as learners collect) under uniform random actions, and a reset state."""
+    import jax
+    import jax.numpy as jnp
+
+    from mamujoco_tasks import wrappers
+
+    benv = wrappers.batched(env, num_envs)
+
+    def body(state, k):
+        actions = jax.random.randint(k, (num_envs, env.num_agents), 0, env.action_size, dtype=jnp.int32)
+        state = benv.step(state, actions)
+        return state, state.reward.sum()
+
+    scan = jax.jit(lambda s, k: jax.lax.scan(body, s, jax.random.split(k, steps)))
+    return scan, jax.jit(benv.reset)(jax.random.key(1))
 
 
 def parse_overrides(overrides: tuple[str, ...]) -> dict:

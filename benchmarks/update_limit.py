@@ -58,8 +58,9 @@ def measure(algo: str, task: str, a: Args) -> dict:
 
     import algorithms
     from algorithms import common
+    from benchmarks import train_speed
     from experiments import update_time
-    from mamujoco_tasks import registry, wrappers
+    from mamujoco_tasks import registry
 
     env = registry.make(task, backend=a.backend)
     learner = algorithms.get(algo).make_learner(algorithms.get(algo).Config(), env)
@@ -83,16 +84,8 @@ def measure(algo: str, task: str, a: Args) -> dict:
     peak = 2.0 * rows * 128 * 128 * a.repeats / update_time.median_time(prod, (x, w), a.trials)
 
     num_envs = learner.config.num_envs * a.seeds
-    benv = wrappers.batched(env, num_envs)
     n_steps = max(1, math.ceil(4000 / num_envs))
-
-    def env_body(state, k):
-        actions = jax.random.randint(k, (num_envs, env.num_agents), 0, env.action_size, dtype=jnp.int32)
-        state = benv.step(state, actions)
-        return state, state.reward.sum()
-
-    env_scan = jax.jit(lambda s, k: jax.lax.scan(env_body, s, jax.random.split(k, n_steps))[1])
-    state = jax.jit(benv.reset)(jax.random.key(2))
+    env_scan, state = train_speed.bare_env_scan(env, num_envs, n_steps)
     env_sps = n_steps * num_envs / update_time.median_time(env_scan, (state, jax.random.key(3)), a.trials)
 
     updates_per_env_step = per_iteration / (learner.steps_per_iteration * a.seeds)  # all seeds' updates at once
