@@ -124,14 +124,18 @@ def _rates(algo: str, lr: float) -> tuple[tuple[str, float], ...]:
 
 
 def lr_grid(
-    *algos: str, lrs: tuple[float, ...] = TUNING_LRS, required: tuple[tuple[str, object], ...] = ()
+    *algos: str,
+    lrs: tuple[float, ...] = TUNING_LRS,
+    required: tuple[tuple[str, object], ...] = (),
+    tag: str = "",
 ) -> tuple[Variant, ...]:
-    """`algo-lr<value>` variants: each algorithm at its Config defaults with
+    """`algo<tag>-lr<value>` variants: each algorithm at its Config defaults with
     every learning rate (`LR_FIELDS`) set to each value of `lrs`, the same grid
-    for every algorithm. Nothing else is overridden but `required`, the
-    fields a task needs set for the learner to run at all (R-PS's
-    `num_roles` on a 2-robot scene), the same in every variant."""
-    return tuple(Variant(f"{a}-lr{_lr_label(lr)}", a, (*required, *_rates(a, lr))) for a in algos for lr in lrs)
+    for every algorithm. Nothing else is overridden but `required`, the same in
+    every variant: the fields a task needs set for the learner to run at all
+    (R-PS's `num_roles` on a 2-robot scene), or the option a grid is about
+    (`recurrent`, with `tag` "-rnn" in the labels)."""
+    return tuple(Variant(f"{a}{tag}-lr{_lr_label(lr)}", a, (*required, *_rates(a, lr))) for a in algos for lr in lrs)
 
 
 def batch_grid(lr: float, sizes: dict[str, tuple[tuple[int, int], ...]]) -> tuple[Variant, ...]:
@@ -180,7 +184,8 @@ FORAGE_ALGOS = ("rps", "maac")
 # own foraging-6 and foraging-9 runs (1,111 s and 1,770 s for 30k env steps x 5
 # seeds: 88 and 81 env steps/s at 10 agents; train_speed gave 68 at load 4);
 # IPPO's and MAAC's navigation rates from the same benchmark on a quiet
-# machine ("IPPO, MAAC and MAPPO on navigation-6", 2026-12-18). The learners
+# machine ("IPPO, MAAC and MAPPO on navigation-6", 2026-12-18); R-PS's there from
+# "Recurrent R-PS" (2026-12-21, alone). The learners
 # differ up to 16-fold (HMaAC's 40 gradient steps per iteration, MAAC's batch
 # of 1024 through an attention critic), so one rate per family misjudged
 # presets by hours. Other agent counts scale as 1/N (the env's and the
@@ -189,7 +194,16 @@ FORAGE_ALGOS = ("rps", "maac")
 CPU_RATE: dict[str, tuple[int, dict[str, float]]] = {
     "navigation": (
         6,
-        {"iql": 1957.0, "qmix": 1506.0, "hmaac": 288.0, "coma": 3154.0, "mappo": 1802.0, "ippo": 1832.0, "maac": 131.0},
+        {
+            "iql": 1957.0,
+            "qmix": 1506.0,
+            "hmaac": 288.0,
+            "coma": 3154.0,
+            "mappo": 1802.0,
+            "ippo": 1832.0,
+            "maac": 131.0,
+            "rps": 1098.0,
+        },
     ),
     "coverage": (
         4,
@@ -198,6 +212,15 @@ CPU_RATE: dict[str, tuple[int, dict[str, float]]] = {
     "foraging": (10, {"rps": 337.0, "maac": 84.0, "qmix": 843.0}),
 }
 """family -> (reference agent count, algo -> training env steps/s summed over 5 seeds)."""
+RECURRENT_RATE: dict[str, dict[str, float]] = {
+    "navigation": {"rps": 319.0, "iql": 550.0, "qmix": 528.0, "mappo": 1183.0},
+}
+"""family -> algo -> training env steps/s summed over 5 seeds with `recurrent=True`,
+at CPU_RATE's agent count, from the same benchmark with `--overrides recurrent=True`
+(MAPPO's also `num_envs=64 rollout_len=25`, the batch its recurrent test and grid
+run): R-PS's alone ("Recurrent R-PS", 2026-12-21), the others' at load 4, beside two
+training runs ("Recurrent IQL, QMIX and MAPPO", 2026-12-21). A GRU learner
+trains 1.5 to 3.5 times slower than its feed-forward self."""
 EVAL_RATE: dict[str, float] = {"navigation": 3724.0, "coverage": 12260.0, "foraging": 1326.0}
 """family -> bare env steps/s at the reference agent count and a 5-seed batch (the
 lowest of the family's bare-env rates in the same benchmark table): greedy
@@ -247,9 +270,12 @@ def estimate_minutes(preset: Preset, steps: int | None = None, runnable: tuple[s
         for v in preset.variants:
             if runnable is not None and v.algo not in runnable:
                 continue
-            if v.algo not in rates:
-                raise ValueError(f"estimate_minutes: no measured {family} training rate for {v.algo!r} (CPU_RATE)")
-            train_s = steps * len(preset.seeds) / (rates[v.algo] * scale)
+            recurrent = bool(dict(v.overrides).get("recurrent", False))
+            mine = RECURRENT_RATE.get(family, {}) if recurrent else rates
+            if v.algo not in mine:
+                table = "RECURRENT_RATE" if recurrent else "CPU_RATE"
+                raise ValueError(f"estimate_minutes: no measured {family} training rate for {v.algo!r} ({table})")
+            train_s = steps * len(preset.seeds) / (mine[v.algo] * scale)
             total += COMPILE_S + train_s + eval_steps * len(preset.seeds) / (EVAL_RATE[family] * scale)
     return total / 60.0
 
@@ -367,6 +393,18 @@ PRESETS = {
     "tune-cov2x5": tuning_grid("coverage-2x5", lr_grid("hmaac"), 200_000),
     "tune-cov2x5-hitmac": tuning_grid("coverage-2x5", lr_grid("hitmac"), 900_000, eval_points=5),
     "tune-forage-small2": tuning_grid("foraging-small-2", lr_grid("rps", required=(("num_roles", 2),)), 800_000),
+    # The recurrent options (a GRU over each agent's observation history) of the
+    # four learners that have one, each at its recurrent learning test's task,
+    # budget and settings but the rate: MAPPO with its feed-forward test's batch
+    # of 64 x 25 (the best point of tune-nav2-batch), R-PS with its two roles,
+    # IQL and QMIX at their defaults. Cheapest first, as in tune-nav2.
+    "tune-nav2-recurrent": tuning_grid(
+        "navigation-2",
+        lr_grid("mappo", required=(("recurrent", True), ("num_envs", 64), ("rollout_len", 25)), tag="-rnn")
+        + lr_grid("qmix", "iql", required=(("recurrent", True),), tag="-rnn")
+        + lr_grid("rps", required=(("recurrent", True), ("num_roles", 2)), tag="-rnn"),
+        200_000,
+    ),
     # A minutes-long grid for tests and for checking an install: a 2-robot
     # scene, the paper's method and a baseline.
     "smoke": Preset(

@@ -56,11 +56,12 @@ def main(argv=None) -> list[launch.Outcome]:
     )
     args = p.parse_args(argv)
     if args.list or args.preset is None:
+        width = max(map(len, PRESETS))
         for name, pr in PRESETS.items():
             est = estimate_minutes(pr, runnable=tuple(algorithms.ALGORITHMS))
             print(
-                f"{name:18s} {pr.figure:10s} {len(pr.tasks_for(False))} task(s) (CPU; {len(pr.tasks)} with --full) "
-                f"x {len(pr.variants)} variant(s), "
+                f"{name:{width}s} {pr.figure:10s} {len(pr.tasks_for(False))} task(s) "
+                f"(CPU; {len(pr.tasks)} with --full) x {len(pr.variants)} variant(s), "
                 f"{pr.cpu_steps:,} steps (CPU, about {est:.0f} min with today's algorithms), "
                 f"{pr.full_steps:,} (--full), seeds {list(pr.seeds)}"
             )

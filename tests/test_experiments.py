@@ -84,8 +84,10 @@ def test_rps_without_roles_is_qmix_with_the_shared_settings():
 
 
 def _batch_grid(preset) -> bool:
-    """A grid over the batch per update (`batch_grid`) rather than over the rates alone."""
-    return any("num_envs" in dict(v.overrides) for v in preset.variants)
+    """A grid over the batch per update (`batch_grid`) rather than over the rates alone:
+    some learner's variants differ in their env batch."""
+    envs = [(v.algo, dict(v.overrides).get("num_envs")) for v in preset.variants]
+    return any(len({e for a, e in envs if a == algo}) > 1 for algo, _ in envs)
 
 
 def test_tuning_grid_is_the_same_for_every_learner():
@@ -98,12 +100,19 @@ def test_tuning_grid_is_the_same_for_every_learner():
             lr_fields = tuple(f for f in fields if f == "lr" or f.endswith("_lr"))
             assert presets.LR_FIELDS.get(algo, ("lr",)) == lr_fields, (algo, lr_fields)
             mine = [v for v in p.variants if v.algo == algo]
-            # every learning rate of the Config at each value of the one grid, nothing else
-            required = {"rps": {"num_roles": 2}}.get(algo, {}) if "small-2" in p.tasks[0] else {}
+            # every learning rate of the Config at each value of the one grid, nothing else but
+            # R-PS's two roles on a 2-robot scene, and the recurrent grid's option (with MAPPO's
+            # batch of tune-nav2-batch's best point, which its recurrent test runs)
+            recurrent = name == "tune-nav2-recurrent"
+            required = {"num_roles": 2} if algo == "rps" else {}
+            if recurrent:
+                required = {"recurrent": True, **required}
+                required |= {"num_envs": 64, "rollout_len": 25} if algo == "mappo" else {}
             assert [dict(v.overrides) for v in mine] == [
                 {**required, **dict.fromkeys(lr_fields, lr)} for lr in presets.TUNING_LRS
             ]
-            assert [v.label for v in mine] == [f"{algo}-lr{x}" for x in ("1e-4", "3e-4", "1e-3", "3e-3")]
+            tag = "-rnn" if recurrent else ""
+            assert [v.label for v in mine] == [f"{algo}{tag}-lr{x}" for x in ("1e-4", "3e-4", "1e-3", "3e-3")]
             assert launch.precheck(_spec(mine[0], task=p.tasks[0])) is None, (name, algo)
 
 
