@@ -178,16 +178,25 @@ def test_defaults_stay_feed_forward():
 # -- learning ----------------------------------------------------------------------
 
 
+LEARN_RECURRENT = qmix.Config(recurrent=True, lr=1e-3)
+
+
 @pytest.mark.slow
 @learning.BOTH_SEED_SETS
 def test_recurrent_qmix_learns_navigation_2(tmp_path, seeds):
     """Each seed set (tests/learning.py) vmapped, 200k env steps per seed,
     the default Config with recurrent=True (GRU 64, chunks of 8, 16 chunks
     per gradient step, the feed-forward learner's 16 gradient steps per 64
-    env steps), each seed's greedy policy scored on 64 fresh episodes
-    against random (0) and the scripted controller (1). Pass: mean
-    normalised score >= 0.4. Measured 2026-12-14 (560-606 s of train.py per
-    set, load 1 to 4): seeds 0-4 mean 0.512 (worst 0.489), the second set
-    0.543 (worst 0.485); the feed-forward learner's test gets 0.544."""
-    out = learning.train_and_score("qmix", qmix.Config(recurrent=True), "navigation-2", 200_000, seeds, tmp_path)
+    env steps) at lr 1e-3, the best rate of the recurrent options' grid
+    (`experiments/run.py tune-nav2-recurrent`, experiments/TUNING.md), each
+    seed's greedy policy scored on 64 fresh episodes against random (0) and
+    the scripted controller (1). Pass: mean normalised score >= 0.4.
+
+    Measured 2026-12-21 at lr 1e-3: seeds 0-4 mean 0.727 (worst 0.689), the
+    grid's run on this test's measure; the second set 0.686 (worst 0.577),
+    this test's body (847 s of train.py beside two grid runs). At the
+    default lr 1e-4 (2026-12-14, 560-606 s per set, load 1 to 4): 0.512
+    (worst 0.489) and 0.543 (worst 0.485); the feed-forward learner's test
+    (at its own grid's best, also 1e-3) gets 0.740 and 0.747."""
+    out = learning.train_and_score("qmix", LEARN_RECURRENT, "navigation-2", 200_000, seeds, tmp_path)
     assert out["normalised_score"].mean() >= 0.4, out
