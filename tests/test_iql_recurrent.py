@@ -277,16 +277,25 @@ def test_defaults_stay_feed_forward():
 # -- learning ----------------------------------------------------------------------
 
 
+LEARN_RECURRENT = iql.Config(recurrent=True, lr=3e-4)
+
+
 @pytest.mark.slow
 @learning.BOTH_SEED_SETS
 def test_recurrent_iql_learns_navigation_2(tmp_path, seeds):
     """Each seed set (tests/learning.py) vmapped, 200k env steps per seed,
     the default Config with recurrent=True (GRU 64, chunks of 8, 16 chunks
     per gradient step, the feed-forward learner's 4 gradient steps per 16
-    env steps), each seed's greedy policy scored on 64 fresh episodes
-    against random (0) and the scripted controller (1). Pass: mean
-    normalised score >= 0.4. Measured: seeds 0-4 (2026-12-14 16:39 UTC, load 1-1.4)
-    mean 0.494, worst seed 0.382, train.py 490 s; the second set (2026-12-18, mujoco
-    4.1.0, load 1-2.7) mean 0.484, worst 0.396, train.py 703 s."""
-    out = learning.train_and_score("iql", iql.Config(recurrent=True), "navigation-2", 200_000, seeds, tmp_path)
+    env steps) at lr 3e-4, the best rate of the recurrent options' grid
+    (`experiments/run.py tune-nav2-recurrent`, experiments/TUNING.md), each
+    seed's greedy policy scored on 64 fresh episodes against random (0) and
+    the scripted controller (1). Pass: mean normalised score >= 0.4.
+
+    Measured 2026-12-21 at lr 3e-4: seeds 0-4 mean 0.705 (worst 0.698), the
+    grid's run on this test's measure; the second set 0.702 (worst 0.652),
+    this test's body (635 s of train.py beside two grid runs). At the default
+    lr 1e-4: seeds 0-4 (2026-12-14 16:39 UTC, load 1-1.4) mean 0.494, worst
+    seed 0.382, train.py 490 s; the second set (2026-12-18, mujoco 4.1.0,
+    load 1-2.7) mean 0.484, worst 0.396, train.py 703 s."""
+    out = learning.train_and_score("iql", LEARN_RECURRENT, "navigation-2", 200_000, seeds, tmp_path)
     assert out["normalised_score"].mean() >= 0.4, out
