@@ -254,8 +254,8 @@ def test_recurrent_mappo_learns_navigation_2(tmp_path, seeds):
     the body of the 400k test's curve below, 345 s and 435 s): seeds 0-4 0.391 (worst 0.333),
     second set 0.392 (worst 0.282), both below, where COMA's learning test reproduced its
     figures to the digit on that host: both sets are strict xfails since. At 400k it passes
-    (test_recurrent_mappo_learns_navigation_2_at_400k). The rate grid every recurrent option
-    got (`experiments/run.py tune-nav2-recurrent`, 2026-12-21) keeps this test's lr 1e-3: on
+    (test_recurrent_mappo_learns_navigation_2_at_400k). The recurrent options' rate grid
+    (`experiments/run.py tune-nav2-recurrent`, 2026-12-21) keeps this test's lr 1e-3: on
     this test's measure 0.242, 0.334, 0.391 and 0.326 at 1e-4, 3e-4, 1e-3 and 3e-3 (seeds
     0-4; the 1e-3 run is this test's seeds-0-4 figure to the digit), so no rate of the grid
     reaches 0.4 at 200k (experiments/TUNING.md).
