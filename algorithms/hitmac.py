@@ -395,17 +395,27 @@ class HiTMAC:
         return Runner(env_state=env_state, params=params, opt=opt, key=key, steps=jnp.zeros((), jnp.int32))
 
     # -- collection ------------------------------------------------------------------------
-    def _env_step(self, params: Params, mask, carry, key):
-        """One env step of every env under the held assignment mask [E, N, M]."""
-        env_state = carry
+    def _executor_pass(self, params: Params, env_state, mask):
+        """Executor rows, logits [E, N, U] and values [E, N] of every env under mask [E, N, M]."""
         rows = jax.vmap(self.executor_rows)(env_state, mask)
         logits, value = jax.vmap(self._exec, in_axes=(None, 0, 0))(params.executor, rows, mask)
+        return rows, logits, value
+
+    def _env_step(self, params: Params, mask, carry, x):
+        """One env step of every env under the held assignment mask [E, N, M]. The carry holds
+        the executors' pass on the current state, so each step runs them once: on the next
+        state, which gives the next step's action and this step's bootstrap value. On the
+        decision's `last` step the pass is on the pre-reset state instead (its bootstrap where an
+        episode was truncated; the next decision has a new mask, so no action is taken from it).
+        Elsewhere the two states differ only where an episode terminated, which takes no
+        bootstrap, so the values are the ones a second pass on the pre-reset state would give."""
+        env_state, rows, logits, value = carry
+        key, last = x
         action = jax.random.categorical(key, logits).astype(jnp.int32)
         next_state = self.benv.step(env_state, action)
         final = wrappers.final_state(next_state)
-        _, next_value = jax.vmap(self._exec, in_axes=(None, 0, 0))(
-            params.executor, jax.vmap(self.executor_rows)(final, mask), mask
-        )
+        source = jax.tree.map(lambda f, n: jnp.where(last, f, n), final, next_state)
+        next_rows, next_logits, next_value = self._executor_pass(params, source, mask)
         step = ExecutorStep(
             rows=rows,
             mask=mask,
@@ -416,7 +426,7 @@ class HiTMAC:
             terminated=next_state.terminated,
             done=next_state.done,
         )
-        return next_state, (step, next_state.reward.mean(-1))
+        return (next_state, next_rows, next_logits, next_value), (step, next_state.reward.mean(-1))
 
     def _decision(self, params: Params, env_state, key, pretraining):
         """One coordinator decision in every env (stage 1's goals while `pretraining`),
@@ -430,8 +440,11 @@ class HiTMAC:
             goals = jax.vmap(self.pretrain_goals)(env_state).reshape(choice.shape)
             choice = jnp.where(pretraining, goals, choice)
         mask = choice.reshape(cfg.num_envs, self.n, self.m)
-        env_state, (steps, team) = jax.lax.scan(
-            lambda c, k: self._env_step(params, mask, c, k), env_state, jax.random.split(k_steps, cfg.period)
+        last = jnp.arange(cfg.period) == cfg.period - 1
+        (env_state, *_), (steps, team) = jax.lax.scan(
+            lambda c, x: self._env_step(params, mask, c, x),
+            (env_state, *self._executor_pass(params, env_state, mask)),
+            (jax.random.split(k_steps, cfg.period), last),
         )
         # Episodes last a multiple of k steps (checked in make_learner), so only the
         # decision's last step can truncate one; a termination inside the decision ends it
