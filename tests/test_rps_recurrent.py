@@ -222,6 +222,8 @@ def test_train_py_resume_gives_the_same_run(tmp_path, monkeypatch):
 
 # R-PS's learning test's settings (tests/test_rps.py: num_roles 2, lr 3e-4, its rate grid's
 # best) with the GRU heads, on the task and budget of the other recurrent options' tests.
+# 3e-4 is the best rate of the recurrent grid too (tune-nav2-recurrent, 2026-12-22: 0.64 on
+# its table against 0.50, 0.61 and 0.42 at 1e-4, 1e-3 and 3e-3; experiments/TUNING.md).
 LEARN_RECURRENT = rps.Config(num_roles=2, lr=3e-4, recurrent=True)
 
 
