@@ -17,7 +17,7 @@ import learning
 import runs
 import train
 from algorithms import hitmac, mappo
-from mamujoco_tasks import registry
+from mamujoco_tasks import registry, wrappers
 
 LN2 = np.log(2.0)  # 0.693147
 H_1 = -(0.75 * np.log(0.75) + 0.25 * np.log(0.25))  # entropy of (0.75, 0.25): 0.562335
@@ -242,6 +242,40 @@ def test_coordinator_pair_state_rows_see_unmasked_pairs(learner, env):
 def _moved(before, after) -> float:
     """The largest change of any leaf between two parameter trees."""
     return max(float(jnp.abs(a - b).max()) for a, b in zip(jax.tree.leaves(after), jax.tree.leaves(before)))
+
+
+def test_collection_bootstraps_from_the_next_step_and_the_pre_reset_state():
+    # One executor pass per env step: inside a decision a step's bootstrap value is the next
+    # step's value under the same mask; on the decision's last step, where the 20-step episode
+    # is truncated here, it is the pass on the pre-reset state, not on the state reset to.
+    # Navigation-2: every robot sees every landmark, so the rows tell the states apart.
+    learner = hitmac.make_learner(TINY, registry.make("navigation-2", backend="native", **TINY_TASK))
+    runner = jax.jit(learner.init)(jax.random.key(0))
+    decide = jax.jit(lambda s, k: learner._decision(runner.params, s, k, jnp.array(False)))
+    state = runner.env_state
+    for d in range(4):  # the episode's four decisions of k = 5 steps
+        state, (_, steps) = decide(state, jax.random.key(d))
+    assert bool(steps.done[-1].all()) and not bool(steps.done[:-1].any())
+    np.testing.assert_array_equal(steps.next_value[:-1], steps.value[1:])
+    _, _, pre_reset = learner._executor_pass(runner.params, wrappers.final_state(state), steps.mask[-1])
+    _, _, reset = learner._executor_pass(runner.params, state, steps.mask[-1])
+    np.testing.assert_allclose(steps.next_value[-1], pre_reset, rtol=1e-6, atol=1e-7)
+    assert not np.allclose(pre_reset, reset)
+    # Where an episode terminates inside a decision (env 1 blows up), the next step acts from
+    # the state reset to; only the decision's last step takes the pre-reset one.
+    start = runner.env_state
+    start = start.replace(physics=start.physics.replace(qvel=start.physics.qvel.at[1].set(1e6)))
+    mask = jnp.ones_like(steps.mask[0])  # every landmark assigned: no row is masked to zero
+    carry = (start, *learner._executor_pass(runner.params, start, mask))
+    env_step = jax.jit(learner._env_step)
+    env_1_rows = lambda s: learner.executor_rows(jax.tree.map(lambda x: x[1], s), mask[1])
+    for last in (False, True):
+        (nxt, rows, _, _), (step, _) = env_step(runner.params, mask, carry, (jax.random.key(5), jnp.array(last)))
+        assert step.terminated.tolist() == [False, True]
+        pre_reset_rows, reset_rows = env_1_rows(wrappers.final_state(nxt)), env_1_rows(nxt)
+        want, other = (pre_reset_rows, reset_rows) if last else (reset_rows, pre_reset_rows)
+        np.testing.assert_array_equal(rows[1], want)
+        assert not np.allclose(rows[1], other)
 
 
 def test_smoke_losses_finite_and_params_change(learner):
