@@ -151,6 +151,19 @@ def batch_grid(lr: float, sizes: dict[str, tuple[tuple[int, int], ...]]) -> tupl
     )
 
 
+def ratio_grid(lr: float, counts: dict[str, tuple[int, ...]]) -> tuple[Variant, ...]:
+    """`algo-lr<lr>-updates<u>` variants: each off-policy algorithm at its
+    Config defaults with every learning rate at `lr` and its gradient steps
+    per iteration (`updates_per_iteration`, per `num_envs` env steps) set to
+    each value of `counts[algo]`: the update ratio the value learners were
+    tuned on (experiments/LEARNING.md), for a learner that was not."""
+    return tuple(
+        Variant(f"{a}-lr{_lr_label(lr)}-updates{u}", a, (*_rates(a, lr), ("updates_per_iteration", u)))
+        for a, us in counts.items()
+        for u in us
+    )
+
+
 def tuning_grid(task: str, grid: tuple[Variant, ...], steps: int, eval_points: int = 4) -> Preset:
     """A tuning preset: `grid` (`lr_grid`) on one task at one budget, the same
     on the CPU and with `--full`, scored on 32 episodes per seed."""
@@ -385,6 +398,14 @@ PRESETS = {
         ),
         200_000,
     ),
+    # MAAC's update ratio, the one that differs from the other off-policy
+    # learners' (its default, one gradient step per 16 env steps, against IQL's,
+    # QMIX's and HMaAC's one per 4), at its tune-nav2 best rate: one per 8 and
+    # one per 4 (2 and 4 updates per iteration of its 16 envs), beside
+    # tune-nav2's own maac-lr1e-3 run at one per 16. `--list` estimates them at
+    # the default ratio; MAAC's time is its updates, so they take about 2 and 4
+    # times as long.
+    "tune-nav2-ratio": tuning_grid("navigation-2", ratio_grid(1e-3, {"maac": (2, 4)}), 200_000),
     # The same grid for the learners whose learning tests run elsewhere, each
     # at its test's task and budget (tests/test_hmaac.py, test_hitmac.py,
     # test_rps.py): HMaAC on coverage-2x5 at 200k, HiT-MAC there at 900k (it

@@ -90,8 +90,13 @@ def _batch_grid(preset) -> bool:
     return any(len({e for a, e in envs if a == algo}) > 1 for algo, _ in envs)
 
 
+def _ratio_grid(preset) -> bool:
+    """A grid over the update ratio (`ratio_grid`): some variant sets `updates_per_iteration`."""
+    return any("updates_per_iteration" in dict(v.overrides) for v in preset.variants)
+
+
 def test_tuning_grid_is_the_same_for_every_learner():
-    grids = {name: p for name, p in PRESETS.items() if p.tuning and not _batch_grid(p)}
+    grids = {name: p for name, p in PRESETS.items() if p.tuning and not _batch_grid(p) and not _ratio_grid(p)}
     assert grids
     for name, p in grids.items():
         algos = list(dict.fromkeys(v.algo for v in p.variants))
@@ -126,6 +131,21 @@ def test_batch_grid_sets_the_rates_and_the_batch_alone():
         assert dict(v.overrides) == {**dict.fromkeys(rates, 1e-3), "num_envs": envs, "rollout_len": steps}, v
         assert algorithms.get(v.algo).Config(**dict(v.overrides)).num_envs == envs
     assert {v.algo for v in p.variants} == {"coma", "mappo", "ippo"}
+    assert launch.precheck(_spec(p.variants[0])) is None
+
+
+def test_ratio_grid_sets_the_rates_and_the_update_ratio_alone():
+    assert [name for name, p in PRESETS.items() if p.tuning and _ratio_grid(p)] == ["tune-nav2-ratio"]
+    p = PRESETS["tune-nav2-ratio"]
+    assert p.tasks == ("navigation-2",) and p.cpu_steps == 200_000
+    config = algorithms.get("maac").Config
+    # one gradient step per 8 and per 4 env steps, beside tune-nav2's maac-lr1e-3 at the default one per 16
+    assert config().num_envs // config().updates_per_iteration == 16
+    configs = [config(**dict(v.overrides)) for v in p.variants]
+    assert [c.num_envs // c.updates_per_iteration for c in configs] == [8, 4]
+    for v, u in zip(p.variants, (2, 4)):
+        assert v.algo == "maac" and v.label == f"maac-lr1e-3-updates{u}"
+        assert dict(v.overrides) == {"critic_lr": 1e-3, "policy_lr": 1e-3, "updates_per_iteration": u}
     assert launch.precheck(_spec(p.variants[0])) is None
 
 
