@@ -83,7 +83,9 @@ class Config:
     learning_starts: int = 1024
     """Env steps collected before the first update (reference: once the buffer holds one batch)."""
     updates_per_iteration: int = 1
-    """Critic-then-actor updates per iteration of `num_envs` env steps: one per 16 env steps by default."""
+    """Critic-then-actor updates per iteration of `num_envs` env steps: one per 16 env steps by default
+    (a plain choice; the reference's is one per 25). One per 8 and one per 4 learn faster per env step on
+    navigation-2 and cost as many times the wall time (experiments/TUNING.md, tune-nav2-ratio)."""
     critic_hidden: int = 128
     """Width of the critic's encoders and Q layer (reference: critic_hidden_dim 128)."""
     attention_heads: int = 4
