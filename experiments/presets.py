@@ -165,7 +165,7 @@ def ratio_grid(lr: float, counts: dict[str, tuple[int, ...]]) -> tuple[Variant, 
 
 
 def tuning_grid(task: str, grid: tuple[Variant, ...], steps: int, eval_points: int = 4) -> Preset:
-    """A tuning preset: `grid` (`lr_grid`) on one task at one budget, the same
+    """A tuning preset: `grid` (`lr_grid`, `batch_grid` or `ratio_grid`) on one task at one budget, the same
     on the CPU and with `--full`, scored on 32 episodes per seed."""
     return Preset(
         TUNING,
