@@ -45,9 +45,11 @@ are bounded by the task), its per-agent reward logging.
 One iteration steps each of the `num_envs` envs once (`steps_per_iteration =
 num_envs`), stores those transitions and takes `updates_per_iteration`
 critic-then-actor updates once `learning_starts` env steps are in: one update
-per 16 env steps by default, the update ratio of the project's IQL, QMIX and
-HMaAC defaults (the reference does 4 updates per 100 env steps). Truncated
-episodes bootstrap from the pre-reset observation; only `terminated` cuts it.
+per 4 env steps on batches of 128 by default, the update ratio and batch of
+the project's IQL, QMIX and R-PS (HMaAC's ratio too), R-PS being MAAC's one
+comparator (the reference does 4 updates of 1024 per 100 env steps).
+Truncated episodes bootstrap from the pre-reset observation; only
+`terminated` cuts it.
 """
 
 from __future__ import annotations
@@ -78,14 +80,17 @@ class Config:
     """Replay capacity in team transitions, one per env step (seed paper: 10000)."""
     num_envs: int = 16
     """Parallel env instances stepped together (project convention for off-policy learners)."""
-    batch_size: int = 1024
-    """Team transitions per update (reference: 1024)."""
+    batch_size: int = 128
+    """Team transitions per update: IQL's, QMIX's and R-PS's 128, for equal samples per env step with them
+    (tuning parity; the reference's 1024 at one update per 25 env steps replays 41 per env step, this 32)."""
     learning_starts: int = 1024
-    """Env steps collected before the first update (reference: once the buffer holds one batch)."""
-    updates_per_iteration: int = 1
-    """Critic-then-actor updates per iteration of `num_envs` env steps: one per 16 env steps by default
-    (a plain choice; the reference's is one per 25). One per 8 and one per 4 learn faster per env step on
-    navigation-2 and cost as many times the wall time (experiments/TUNING.md, tune-nav2-ratio)."""
+    """Env steps collected before the first update (the reference waits for one batch, 1024 there; IQL's
+    and QMIX's 1000, rounded to whole iterations)."""
+    updates_per_iteration: int = 4
+    """Critic-then-actor updates per iteration of `num_envs` env steps: one per 4 env steps, the update ratio
+    of IQL, QMIX, R-PS and HMaAC (tuning parity; the reference's is one per 25). At batch 1024 one per 8 and
+    one per 4 scored above one per 16 on navigation-2 at equal env steps, so the ratio is not left unequal
+    (experiments/TUNING.md, tune-nav2-ratio)."""
     critic_hidden: int = 128
     """Width of the critic's encoders and Q layer (reference: critic_hidden_dim 128)."""
     attention_heads: int = 4

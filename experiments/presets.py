@@ -151,14 +151,20 @@ def batch_grid(lr: float, sizes: dict[str, tuple[tuple[int, int], ...]]) -> tupl
     )
 
 
-def ratio_grid(lr: float, counts: dict[str, tuple[int, ...]]) -> tuple[Variant, ...]:
-    """`algo-lr<lr>-updates<u>` variants: each off-policy algorithm at its
+def ratio_grid(
+    lr: float,
+    counts: dict[str, tuple[int, ...]],
+    required: tuple[tuple[str, object], ...] = (),
+    tag: str = "",
+) -> tuple[Variant, ...]:
+    """`algo<tag>-lr<lr>-updates<u>` variants: each off-policy algorithm at its
     Config defaults with every learning rate at `lr` and its gradient steps
     per iteration (`updates_per_iteration`, per `num_envs` env steps) set to
     each value of `counts[algo]`: the update ratio the value learners were
-    tuned on (experiments/LEARNING.md), for a learner that was not."""
+    tuned on (experiments/LEARNING.md), for a learner that was not. `required`
+    and `tag` as in `lr_grid` (a batch size that is no longer the default)."""
     return tuple(
-        Variant(f"{a}-lr{_lr_label(lr)}-updates{u}", a, (*_rates(a, lr), ("updates_per_iteration", u)))
+        Variant(f"{a}{tag}-lr{_lr_label(lr)}-updates{u}", a, (*required, *_rates(a, lr), ("updates_per_iteration", u)))
         for a, us in counts.items()
         for u in us
     )
@@ -193,14 +199,17 @@ FORAGE_ALGOS = ("rps", "maac")
 # seeds, at the algorithm's default num_envs, for the reference agent count
 # of each family, from `python benchmarks/train_speed.py --seeds 5
 # --chunk-steps 2000 --warmup-steps 2000 --repeats 2 --tasks TASK`
-# (benchmarks/RESULTS.md, "Training speed, 5 seeds"); MAAC's from forage-time's
-# own foraging-6 and foraging-9 runs (1,111 s and 1,770 s for 30k env steps x 5
-# seeds: 88 and 81 env steps/s at 10 agents; train_speed gave 68 at load 4);
-# IPPO's and MAAC's navigation rates from the same benchmark on a quiet
-# machine ("IPPO, MAAC and MAPPO on navigation-6", 2026-12-18); R-PS's there from
-# "Recurrent R-PS" (2026-12-21, alone). The learners
-# differ up to 16-fold (HMaAC's 40 gradient steps per iteration, MAAC's batch
-# of 1024 through an attention critic), so one rate per family misjudged
+# (benchmarks/RESULTS.md, "Training speed, 5 seeds"); IPPO's navigation rate
+# from the same benchmark on a quiet machine ("IPPO, MAAC and MAPPO on
+# navigation-6", 2026-12-18); R-PS's there from "Recurrent R-PS" (2026-12-21,
+# alone). MAAC's are its old rates (navigation-6 131 from that benchmark;
+# foraging 84 from forage-time's own foraging-6 and -9 runs, 1,111 s and 1,770 s
+# for 30k env steps x 5 seeds) times the speed-up of its defaults of 2026-12-22
+# (batch 128 at one update per 4 env steps, for 1024 at one per 16), 2.15 on
+# navigation-6 and 2.07 on foraging-10, both measured old against new in one
+# sitting ("MAAC at the value learners' ratio and batch"). The learners
+# differ up to 10-fold (HMaAC's 40 gradient steps per iteration, MAAC's
+# attention critic), so one rate per family misjudged
 # presets by hours. Other agent counts scale as 1/N (the env's and the
 # per-agent networks' cost is per robot). The machine was shared while most
 # were measured (load 2-4): these are rates at moderate load.
@@ -214,7 +223,7 @@ CPU_RATE: dict[str, tuple[int, dict[str, float]]] = {
             "coma": 3154.0,
             "mappo": 1802.0,
             "ippo": 1832.0,
-            "maac": 131.0,
+            "maac": 282.0,
             "rps": 1098.0,
         },
     ),
@@ -222,7 +231,7 @@ CPU_RATE: dict[str, tuple[int, dict[str, float]]] = {
         4,
         {"iql": 4395.0, "qmix": 3177.0, "hmaac": 533.0, "coma": 8404.0, "mappo": 4155.0, "hitmac": 2384.0},
     ),
-    "foraging": (10, {"rps": 337.0, "maac": 84.0, "qmix": 843.0}),
+    "foraging": (10, {"rps": 337.0, "maac": 174.0, "qmix": 843.0}),
 }
 """family -> (reference agent count, algo -> training env steps/s summed over 5 seeds)."""
 RECURRENT_RATE: dict[str, dict[str, float]] = {
@@ -309,9 +318,10 @@ PRESETS = {
         "Fig. 11",
         tuple(f"foraging-{n}" for n in range(7, 16)),
         variants(*FORAGE_ALGOS),
-        # R-PS's pre-training ends at 20k env steps, so its roles do not act
-        # within the CPU budget: only --full compares R-PS as the paper defines it.
-        cpu_steps=20_000,
+        # R-PS's pre-training ends at 20k env steps, so its roles act in the
+        # last third of the CPU budget (until 2026-12-22 the budget was 20k, and
+        # they never acted); --full compares R-PS as the paper trains it.
+        cpu_steps=30_000,
         cpu_tasks=("foraging-7", "foraging-11", "foraging-15"),
         proposed="rps",
         measure="food_per_100",
@@ -335,7 +345,7 @@ PRESETS = {
         "Fig. 13",
         tuple(f"foraging-{n}" for n in (6, 8, 10, 12)),
         variants(*FORAGE_ALGOS),
-        cpu_steps=30_000,
+        cpu_steps=50_000,  # 30k until 2026-12-22, when MAAC's defaults trained at half the speed
         cpu_tasks=("foraging-6", "foraging-12"),
         proposed="rps",
         # The paper's rounds are 100 steps (section 4.2.3); the task's default is 200.
@@ -398,14 +408,20 @@ PRESETS = {
         ),
         200_000,
     ),
-    # MAAC's update ratio, the one that differs from the other off-policy
-    # learners' (its default, one gradient step per 16 env steps, against IQL's,
-    # QMIX's and HMaAC's one per 4), at its tune-nav2 best rate: one per 8 and
-    # one per 4 (2 and 4 updates per iteration of its 16 envs), beside
-    # tune-nav2's own maac-lr1e-3 run at one per 16. `--list` estimates them at
-    # the default ratio; MAAC's time is its updates, so they take about 2 and 4
-    # times as long.
-    "tune-nav2-ratio": tuning_grid("navigation-2", ratio_grid(1e-3, {"maac": (2, 4)}), 200_000),
+    # MAAC's update ratio when it differed from the other off-policy learners'
+    # (its default then, batches of 1024 at one gradient step per 16 env steps,
+    # against IQL's, QMIX's, R-PS's and HMaAC's one per 4), at its tune-nav2
+    # best rate then: one per 16, 8 and 4 (1, 2 and 4 updates per iteration of
+    # its 16 envs) at batch 1024. It showed the ratio decides comparisons over
+    # env steps, so MAAC's defaults became the value learners' ratio and batch
+    # (experiments/TUNING.md). `--list` estimates these at the default batch and
+    # ratio (about 21 minutes a run); they took 53 and 111 minutes and the third
+    # about 3.6 hours, side by side on the 2 cores.
+    "tune-nav2-ratio": tuning_grid(
+        "navigation-2",
+        ratio_grid(1e-3, {"maac": (1, 2, 4)}, required=(("batch_size", 1024),), tag="-batch1024"),
+        200_000,
+    ),
     # The same grid for the learners whose learning tests run elsewhere, each
     # at its test's task and budget (tests/test_hmaac.py, test_hitmac.py,
     # test_rps.py): HMaAC on coverage-2x5 at 200k, HiT-MAC there at 900k (it

@@ -134,18 +134,34 @@ def test_batch_grid_sets_the_rates_and_the_batch_alone():
     assert launch.precheck(_spec(p.variants[0])) is None
 
 
-def test_ratio_grid_sets_the_rates_and_the_update_ratio_alone():
+def test_ratio_grid_at_the_old_batch_and_maac_at_the_value_learners_ratio():
     assert [name for name, p in PRESETS.items() if p.tuning and _ratio_grid(p)] == ["tune-nav2-ratio"]
     p = PRESETS["tune-nav2-ratio"]
     assert p.tasks == ("navigation-2",) and p.cpu_steps == 200_000
     config = algorithms.get("maac").Config
-    # one gradient step per 8 and per 4 env steps, beside tune-nav2's maac-lr1e-3 at the default one per 16
-    assert config().num_envs // config().updates_per_iteration == 16
+    # MAAC's old batch of 1024 at one gradient step per 16, 8 and 4 env steps; its defaults are now
+    # the value learners' ratio and batch
+    assert config().num_envs // config().updates_per_iteration == 4
+    for other in ("iql", "qmix", "rps"):
+        c = algorithms.get(other).Config()
+        assert (c.batch_size, c.num_envs * getattr(c, "rollout_len", 1) // c.updates_per_iteration) == (
+            config().batch_size,
+            4,
+        ), other
     configs = [config(**dict(v.overrides)) for v in p.variants]
-    assert [c.num_envs // c.updates_per_iteration for c in configs] == [8, 4]
-    for v, u in zip(p.variants, (2, 4)):
-        assert v.algo == "maac" and v.label == f"maac-lr1e-3-updates{u}"
-        assert dict(v.overrides) == {"critic_lr": 1e-3, "policy_lr": 1e-3, "updates_per_iteration": u}
+    assert [(c.batch_size, c.num_envs // c.updates_per_iteration) for c in configs] == [
+        (1024, 16),
+        (1024, 8),
+        (1024, 4),
+    ]
+    for v, u in zip(p.variants, (1, 2, 4)):
+        assert v.algo == "maac" and v.label == f"maac-batch1024-lr1e-3-updates{u}"
+        assert dict(v.overrides) == {
+            "batch_size": 1024,
+            "critic_lr": 1e-3,
+            "policy_lr": 1e-3,
+            "updates_per_iteration": u,
+        }
     assert launch.precheck(_spec(p.variants[0])) is None
 
 

@@ -232,7 +232,8 @@ def uninterrupted(tmp_path_factory):
 
 def test_trains_from_train_py(uninterrupted):
     runner = uninterrupted.runner
-    assert uninterrupted.iteration == 20 and int(runner.updates[0]) == 17  # from iteration 4 (8 env steps) on
+    # from iteration 4 (8 env steps) on, updates_per_iteration (4) in each of the 17 iterations
+    assert uninterrupted.iteration == 20 and int(runner.updates[0]) == 17 * TINY.updates_per_iteration == 68
     assert int(runner.buffer.size[0]) == 40
     with open(os.path.join(uninterrupted.run_dir, "train.csv")) as f:
         header = f.readline().strip().split(",")
@@ -274,15 +275,19 @@ LEARN_CONFIG = maac.Config(critic_lr=1e-3, policy_lr=1e-3)
 def test_maac_learns_navigation_2(tmp_path, seeds):
     """Five seeds vmapped in one train.py run on navigation-2 (v1; the first
     set fixed before the first run, the second drawn by rule:
-    tests/learning.py), 200k env steps each (12.5k updates at one per 16 env
-    steps), MAAC's defaults at its tune-nav2 best rate, 1e-3 for both rates
-    (also the reference's; experiments/TUNING.md); greedy normalised score
-    (0 = uniform random, 1 = the scripted controller) on 64 fresh episodes
-    per seed. Pass: mean >= 0.4 and every seed >= 0.3. Measured
-    (2026-12-21): second set mean 0.647 (worst 0.587), train.py 1874 s alone;
-    seeds 0-4 mean 0.682 (worst 0.650), train.py 2184 s beside a training
-    run, the figures tune-nav2's run of this setting gives on this measure. Until then the test ran batch 128 (found by
-    hand; 1/8 of the default's time per update): 0.644 (worst 0.615) and
-    0.650 (worst 0.579)."""
+    tests/learning.py), 200k env steps each (50k updates of 128 at one per 4
+    env steps), MAAC's defaults at the best rate of its tune-nav2 grid (run at
+    its old defaults), 1e-3 for both rates (also the reference's;
+    experiments/TUNING.md, "MAAC at the value learners' ratio and batch");
+    greedy normalised score (0 = uniform random, 1 = the scripted controller)
+    on 64 fresh episodes per seed. Pass: mean >= 0.7 and every seed >= 0.4,
+    HMaAC's bar, raised from the issue's 0.4 and 0.3 after the runs below so
+    that a regression to the old defaults' level fails. Measured
+    (2026-12-22, the two sets side by side, train.py 2037 and 2027 s): seeds
+    0-4 mean 0.909 (worst 0.887), second set 0.892 (worst 0.847). Until
+    2026-12-22 the defaults were batches of 1024 at one update per 16 env
+    steps: 0.682 (worst 0.650) and 0.647 (worst 0.587); before that the test
+    ran batch 128 at one per 16: 0.644 (worst 0.615) and 0.650 (worst 0.579)
+    on the two sets."""
     out = learning.train_and_score("maac", LEARN_CONFIG, "navigation-2", 200_000, seeds, tmp_path)
-    assert out["normalised_score"].mean() >= 0.4 and out["normalised_score"].min() >= 0.3, out
+    assert out["normalised_score"].mean() >= 0.7 and out["normalised_score"].min() >= 0.4, out
