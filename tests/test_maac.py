@@ -281,7 +281,7 @@ def test_maac_learns_navigation_2(tmp_path, seeds):
     experiments/TUNING.md, "MAAC at the value learners' ratio and batch");
     greedy normalised score (0 = uniform random, 1 = the scripted controller)
     on 64 fresh episodes per seed. Pass: mean >= 0.7 and every seed >= 0.4,
-    HMaAC's bar, raised from the issue's 0.4 and 0.3 after the runs below so
+    HMaAC's bar, raised from 0.4 and 0.3 after the runs below so
     that a regression to the old defaults' level fails. Measured
     (2026-12-22, the two sets side by side, train.py 2037 and 2027 s): seeds
     0-4 mean 0.909 (worst 0.887), second set 0.892 (worst 0.847). Until
