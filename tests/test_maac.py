@@ -276,9 +276,10 @@ def test_maac_learns_navigation_2(tmp_path, seeds):
     """Five seeds vmapped in one train.py run on navigation-2 (v1; the first
     set fixed before the first run, the second drawn by rule:
     tests/learning.py), 200k env steps each (50k updates of 128 at one per 4
-    env steps), MAAC's defaults at the best rate of its tune-nav2 grid (run at
-    its old defaults), 1e-3 for both rates (also the reference's;
-    experiments/TUNING.md, "MAAC at the value learners' ratio and batch");
+    env steps), MAAC's defaults at the best rate of its tune-nav2 grid (at
+    its old defaults and again at these), 1e-3 for both rates (also the
+    reference's; experiments/TUNING.md, "MAAC at the value learners' ratio
+    and batch");
     greedy normalised score (0 = uniform random, 1 = the scripted controller)
     on 64 fresh episodes per seed. Pass: mean >= 0.7 and every seed >= 0.4,
     HMaAC's bar, raised from 0.4 and 0.3 after the runs below so
