@@ -334,7 +334,8 @@ PRESETS = {
         # Enough training to pass R-PS's pre-training (20k env steps) with a
         # filled buffer, so the timed update is the one it runs from then on:
         # the measure, not the clock, sets this budget. The CPU version's three
-        # agent counts took 96 minutes here (experiments/RESULTS.md).
+        # agent counts took 96 minutes here at MAAC's old defaults, 60 at its
+        # new ones, two runs at a time (experiments/RESULTS.md).
         cpu_steps=30_000,
         cpu_tasks=("foraging-6", "foraging-9", "foraging-12"),
         proposed="rps",
