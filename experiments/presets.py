@@ -280,6 +280,8 @@ def estimate_minutes(preset: Preset, steps: int | None = None, runnable: tuple[s
     algorithms.ALGORITHMS to leave out missing ones). Per run: `COMPILE_S` + training env steps of all seeds / the
     algorithm's `CPU_RATE` on the task's family + evaluation env steps of all
     seeds / the family's `EVAL_RATE`, both rates scaled by agent count.
+    Runs are counted one after another, as the local launcher runs them.
+    Overrides of the update work (`uncounted_overrides`) are not counted.
     Raises ValueError for a variant whose algorithm has no measured rate."""
     steps = preset.cpu_steps if steps is None else steps
     total = 0.0
@@ -300,6 +302,27 @@ def estimate_minutes(preset: Preset, steps: int | None = None, runnable: tuple[s
             train_s = steps * len(preset.seeds) / (mine[v.algo] * scale)
             total += COMPILE_S + train_s + eval_steps * len(preset.seeds) / (EVAL_RATE[family] * scale)
     return total / 60.0
+
+
+UNCOUNTED_FIELDS = ("batch_size", "updates_per_iteration", "epochs", "num_minibatches")
+"""Config fields that change the update work per env step, which `estimate_minutes`
+does not model: it counts each learner at its measured default rate. Where
+tune-nav2-ratio raised MAAC's batch and update ratio, the estimate of 21 minutes
+a run stood against 53 minutes to 3.6 hours measured."""
+
+
+def uncounted_overrides(preset: Preset, runnable: tuple[str, ...] | None = None) -> tuple[str, ...]:
+    """The `UNCOUNTED_FIELDS` that `preset`'s variants (those whose algorithm is in
+    `runnable`, default all) override: where there are any, `estimate_minutes`
+    is the preset's time at the default update work, not its own."""
+    fields = {
+        name
+        for v in preset.variants
+        if runnable is None or v.algo in runnable
+        for name, _ in v.overrides
+        if name in UNCOUNTED_FIELDS
+    }
+    return tuple(f for f in UNCOUNTED_FIELDS if f in fields)
 
 
 PRESETS = {
@@ -416,8 +439,9 @@ PRESETS = {
     # its 16 envs) at batch 1024. It showed the ratio decides comparisons over
     # env steps, so MAAC's defaults became the value learners' ratio and batch
     # (experiments/TUNING.md). `--list` estimates these at the default batch and
-    # ratio (about 21 minutes a run); they took 53 and 111 minutes and the third
-    # about 3.6 hours, side by side on the 2 cores.
+    # ratio (about 21 minutes a run) and says so (`uncounted_overrides`); they
+    # took 53 and 111 minutes and the third about 3.6 hours, side by side on the
+    # 2 cores.
     "tune-nav2-ratio": tuning_grid(
         "navigation-2",
         ratio_grid(1e-3, {"maac": (1, 2, 4)}, required=(("batch_size", 1024),), tag="-batch1024"),

@@ -28,7 +28,7 @@ sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
 import algorithms  # noqa: E402
 from experiments import launch, report  # noqa: E402
-from experiments.presets import PRESETS, estimate_minutes  # noqa: E402
+from experiments.presets import PRESETS, estimate_minutes, uncounted_overrides  # noqa: E402
 
 NOT_RUN = "not run yet"
 """The status `--report-only` gives a run not finished."""
@@ -58,11 +58,14 @@ def main(argv=None) -> list[launch.Outcome]:
     if args.list or args.preset is None:
         width = max(map(len, PRESETS))
         for name, pr in PRESETS.items():
-            est = estimate_minutes(pr, runnable=tuple(algorithms.ALGORITHMS))
+            runnable = tuple(algorithms.ALGORITHMS)
+            est = estimate_minutes(pr, runnable=runnable)
+            uncounted = uncounted_overrides(pr, runnable=runnable)
+            caveat = f" at the default update work, its {', '.join(uncounted)} not counted" if uncounted else ""
             print(
                 f"{name:{width}s} {pr.figure:10s} {len(pr.tasks_for(False))} task(s) "
                 f"(CPU; {len(pr.tasks)} with --full) x {len(pr.variants)} variant(s), "
-                f"{pr.cpu_steps:,} steps (CPU, about {est:.0f} min with today's algorithms), "
+                f"{pr.cpu_steps:,} steps (CPU, about {est:.0f} min with today's algorithms{caveat}), "
                 f"{pr.full_steps:,} (--full), seeds {list(pr.seeds)}"
             )
         return []

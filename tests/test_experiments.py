@@ -8,6 +8,7 @@ import dataclasses
 import functools
 import glob
 import os
+import re
 
 import numpy as np
 import pytest
@@ -45,6 +46,7 @@ def test_presets_budgets_and_seeds():
         # Sized for about 90 minutes on the CPU machine with every variant written; the
         # update-time preset's budget is what its measure needs (R-PS past its pre-training).
         minutes = presets.estimate_minutes(p)
+        assert presets.uncounted_overrides(p) == (), name  # so the estimate counts what it runs
         if p.measure == "update_time":
             import algorithms.rps as rps
 
@@ -56,6 +58,9 @@ def test_presets_budgets_and_seeds():
         assert set(p.tasks_for(full=False)) <= set(p.tasks_for(full=True)) == set(p.tasks), name
         for t in p.tasks:
             registry.resolve(t)
+    # MAAC's batch and update ratio raised: `--list` says its estimate leaves them out
+    assert presets.uncounted_overrides(PRESETS["tune-nav2-ratio"]) == ("batch_size", "updates_per_iteration")
+    assert presets.uncounted_overrides(PRESETS["tune-nav2-ratio"], runnable=("iql",)) == ()
     assert PRESETS["forage-curves"].task_overrides == ("episode_length=100",)
     assert PRESETS["forage-scale"].measure == "food_per_100"
     assert PRESETS["forage-time"].measure == "update_time"
@@ -356,6 +361,16 @@ def test_a_killed_grid_resumes_its_run_past_a_damaged_checkpoint(tmp_path, capsy
     (again,) = launch.run_grid([spec], results, log=lines.append)
     assert again.status == "done" and any("finished before, skipped" in ln for ln in lines)
     assert len(again.rows) == len(o.rows)
+
+
+def test_list_gives_each_preset_its_estimate_and_its_caveat(capsys):
+    from experiments import run
+
+    assert run.main(["--list"]) == []
+    lines = {ln.split()[0]: ln for ln in capsys.readouterr().out.splitlines()}
+    assert set(lines) == set(PRESETS)
+    assert re.search(r"about \d+ min with today's algorithms\), 5,000,000 \(--full\)", lines["nav6"])
+    assert "at the default update work, its batch_size, updates_per_iteration not counted" in lines["tune-nav2-ratio"]
 
 
 def test_report_only_tables_the_finished_runs_and_runs_none(tmp_path, monkeypatch):
