@@ -306,9 +306,8 @@ def estimate_minutes(preset: Preset, steps: int | None = None, runnable: tuple[s
 
 UNCOUNTED_FIELDS = ("batch_size", "updates_per_iteration", "epochs", "num_minibatches")
 """Config fields that change the update work per env step, which `estimate_minutes`
-does not model: it counts each learner at its measured default rate. Where
-tune-nav2-ratio raised MAAC's batch and update ratio, the estimate of 21 minutes
-a run stood against 53 minutes to 3.6 hours measured."""
+does not model: it counts each learner at its measured default rate (see
+tune-nav2-ratio's comment for how far off that can be)."""
 
 
 def uncounted_overrides(preset: Preset, runnable: tuple[str, ...] | None = None) -> tuple[str, ...]:

@@ -57,8 +57,8 @@ def main(argv=None) -> list[launch.Outcome]:
     args = p.parse_args(argv)
     if args.list or args.preset is None:
         width = max(map(len, PRESETS))
+        runnable = tuple(algorithms.ALGORITHMS)
         for name, pr in PRESETS.items():
-            runnable = tuple(algorithms.ALGORITHMS)
             est = estimate_minutes(pr, runnable=runnable)
             uncounted = uncounted_overrides(pr, runnable=runnable)
             caveat = f" at the default update work, its {', '.join(uncounted)} not counted" if uncounted else ""
