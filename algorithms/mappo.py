@@ -311,7 +311,7 @@ class PPONet(nn.Module):
 
 class RecurrentPPONet(nn.Module):
     """The reference's recurrent actor/critic (R_Actor, R_Critic): the MLP of `PPONet`, a GRU
-    (LeCun-normal weights, see below; zero biases), LayerNorm on its output, the output layer.
+    (orthogonal weights of gain 1, zero biases), LayerNorm on its output, the output layer.
     `(h [..., rnn_hidden], x [..., D]) -> (h', out [..., out])`."""
 
     features: Sequence[int]
@@ -326,11 +326,8 @@ class RecurrentPPONet(nn.Module):
         x = norm(x)
         for f in self.features:
             x = norm(nn.relu(nn.Dense(f, kernel_init=networks.orthogonal(math.sqrt(2.0)))(x)))
-        # LeCun-normal GRU kernels, not the reference's orthogonal ones: chosen
-        # when flax's QR-based orthogonal init deadlocked vmapped inits
-        # (networks.orthogonal), and the recurrent learner has run with them since.
-        lecun = nn.initializers.lecun_normal()
-        h, y = nn.GRUCell(self.rnn_hidden, kernel_init=lecun, recurrent_kernel_init=lecun)(h, x)
+        ortho = networks.orthogonal(1.0)  # the reference's orthogonal_ GRU weights, per gate here
+        h, y = nn.GRUCell(self.rnn_hidden, kernel_init=ortho, recurrent_kernel_init=ortho)(h, x)
         return h, nn.Dense(self.out, kernel_init=networks.orthogonal(self.out_gain))(norm(y))
 
 

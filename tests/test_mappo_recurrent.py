@@ -184,6 +184,23 @@ def test_act_threads_the_hidden_state(rollouts, learner, env):
     assert np.abs(np.asarray(ends[0][0] - ends[1][0])).max() > 1e-6  # the output layer's gain is 0.01
 
 
+def test_gru_kernels_start_orthogonal_without_lapack(learner):
+    """The reference's orthogonal_ GRU weights (gain 1; zero biases), each gate's kernel here,
+    drawn without the batched LAPACK QR that hung seed-vmapped inits (networks.orthogonal)."""
+    params = learner.init(jax.random.key(0)).params
+    for net in (params.actor, params.critic):
+        gru = net["params"]["GRUCell_0"]
+        assert set(gru) == {"ir", "iz", "in", "hr", "hz", "hn"}
+        for gate in gru.values():
+            w = np.asarray(gate["kernel"])
+            gram = w.T @ w if w.shape[0] >= w.shape[1] else w @ w.T
+            np.testing.assert_allclose(gram, np.eye(min(w.shape)), atol=1e-5)
+            if "bias" in gate:
+                assert not np.asarray(gate["bias"]).any()
+    hlo = jax.jit(jax.vmap(learner.init)).lower(jax.random.split(jax.random.key(0), 5)).as_text()
+    assert "geqrf" not in hlo and "lapack" not in hlo.lower()
+
+
 @pytest.mark.parametrize(
     "field, value, match",
     [
@@ -229,12 +246,6 @@ LEARN_RECURRENT = dataclasses.replace(LEARN_CONFIG, recurrent=True)
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(
-    strict=True,
-    raises=AssertionError,
-    reason="measured 2026-12-21 16:25-16:47 UTC on that day's second host: mean normalised score 0.391 "
-    "(seeds 0-4) and 0.392 (second set) at 200k steps: < 0.4; the test at 400k passes",
-)
 @learning.BOTH_SEED_SETS
 def test_recurrent_mappo_learns_navigation_2(tmp_path, seeds):
     """Each seed set (tests/learning.py) vmapped in one train.py run, 200k env steps per
@@ -242,28 +253,24 @@ def test_recurrent_mappo_learns_navigation_2(tmp_path, seeds):
     against the uniform random policy (0) and the scripted controller (1) on the same
     episodes. Pass: mean normalised score over seeds >= 0.4 (the feed-forward test's threshold).
 
-    Measured 2026-12-21 at LEARN_RECURRENT (1194 s of pytest for both sets, beside two
-    training runs): seeds 0-4 mean 0.419 (worst 0.329), second set 0.410 (worst 0.335), where
-    the feed-forward learner at the same settings gets 0.461 and 0.429 (tests/test_mappo.py).
-    Again once the epochs stopped shuffling their one minibatch, which changes nothing but the
-    order in which the loss is summed, so the runs follow other trajectories (13:44-13:58 UTC,
-    838 s for both sets): seeds 0-4 0.373 (worst 0.329), second set 0.408 (worst 0.353). The
-    threshold lies inside what rounding alone moves this learner by: it does not hold 0.4 on
-    both sets, and seeds 0-4 are a strict xfail (the feed-forward test moved by 0.01 to 0.02).
-    On a new host the same day, the same code and libraries (16:25-16:47 UTC, train.py through
-    the body of the 400k test's curve below, 345 s and 435 s): seeds 0-4 0.391 (worst 0.333),
-    second set 0.392 (worst 0.282), both below, where COMA's learning test reproduced its
-    figures to the digit on that host: both sets are strict xfails since. At 400k it passes
+    Measured 2026-12-22 14:04 UTC, once the GRU kernels started orthogonal as the reference's
+    do (they had been LeCun-normal since flax's QR-based orthogonal init hung seed-vmapped
+    inits; networks.orthogonal draws them without the QR), alone, 1360 s of pytest for this
+    test and the 400k one on both sets: seeds 0-4 0.415 (worst 0.387), second set 0.435
+    (worst 0.381). It passes, by less than rounding alone has moved this learner: with the
+    LeCun-normal kernels it gave 0.419 and 0.410 (2026-12-21), 0.373 and 0.408 once the
+    epochs stopped shuffling their one minibatch (nothing changed but the order the loss is
+    summed in), 0.391 and 0.392 on another host with the same code and libraries, and was a
+    strict xfail from then until the init changed. At 400k it passes with room
     (test_recurrent_mappo_learns_navigation_2_at_400k). The recurrent options' rate grid
-    (`experiments/run.py tune-nav2-recurrent`, 2026-12-21) keeps this test's lr 1e-3: on
-    this test's measure 0.242, 0.334, 0.391 and 0.326 at 1e-4, 3e-4, 1e-3 and 3e-3 (seeds
-    0-4; the 1e-3 run is this test's seeds-0-4 figure to the digit), so no rate of the grid
-    reaches 0.4 at 200k (experiments/TUNING.md).
-    At the feed-forward test's earlier setting (lr 7e-4, 16 x 25 steps, 15 epochs) it stayed
-    below, 0.337 and 0.340 (2026-12-14 and 18), and was a strict xfail until this run.
+    (`experiments/run.py tune-nav2-recurrent`, 2026-12-21, LeCun-normal kernels) keeps this
+    test's lr 1e-3: 0.242, 0.334, 0.391 and 0.326 on this test's measure at 1e-4, 3e-4,
+    1e-3 and 3e-3 (seeds 0-4; experiments/TUNING.md). At the feed-forward test's earlier
+    setting (lr 7e-4, 16 x 25 steps, 15 epochs) it gave 0.337 and 0.340 (2026-12-14 and 18).
     navigation-2's observation is the whole state the robot needs, so the GRU has nothing to
-    remember and costs sample efficiency here; the recurrent option is for partially
-    observable tasks."""
+    remember and costs sample efficiency here (the feed-forward learner at the same settings:
+    0.461 and 0.429, tests/test_mappo.py); the recurrent option is for partially observable
+    tasks."""
     out = learning.train_and_score("mappo", LEARN_RECURRENT, "navigation-2", 200_000, seeds, tmp_path)
     assert out["normalised_score"].mean() >= 0.4, out
 
@@ -273,13 +280,15 @@ def test_recurrent_mappo_learns_navigation_2(tmp_path, seeds):
 def test_recurrent_mappo_learns_navigation_2_at_400k(tmp_path, seeds):
     """The test above at twice its budget. Pass: mean normalised score >= 0.4, the same mark.
 
-    The curve, at LEARN_RECURRENT on the test's measure (64 fresh episodes per seed), one
-    train.py run per seed set resumed at 400k (2026-12-21 16:25-16:54 UTC, beside the default
-    suite in a fresh venv): seeds 0-4 0.391 / 0.502 at 200k / 400k (worst seed 0.333 /
-    0.386); second set 0.392 / 0.482 (worst 0.282 / 0.341). The budget, 400k, was read off
-    seeds 0-4's curve, as COMA's 600k was (tests/test_coma.py), before any of the second
-    set's scores had been seen. This test on both sets (16:58-17:15 UTC, alone, 1041 s of
-    pytest, train.py 522 s and 498 s): 0.502 (worst 0.386) and 0.482 (worst 0.341), the
-    curve's figures to the digit."""
+    The curve, at LEARN_RECURRENT with the LeCun-normal GRU kernels of then, on the test's
+    measure (64 fresh episodes per seed), one train.py run per seed set resumed at 400k
+    (2026-12-21 16:25-16:54 UTC, beside the default suite in a fresh venv): seeds 0-4 0.391
+    / 0.502 at 200k / 400k (worst seed 0.333 / 0.386); second set 0.392 / 0.482 (worst 0.282
+    / 0.341). The budget, 400k, was read off seeds 0-4's curve, as COMA's 600k was
+    (tests/test_coma.py), before any of the second set's scores had been seen. This test on
+    both sets (16:58-17:15 UTC, alone, 1041 s of pytest, train.py 522 s and 498 s): 0.502
+    (worst 0.386) and 0.482 (worst 0.341), the curve's figures to the digit. With the
+    reference's orthogonal GRU kernels (2026-12-22, the test itself, alone, train.py 427 s
+    and 420 s): 0.504 (worst 0.438) and 0.536 (worst 0.454)."""
     out = learning.train_and_score("mappo", LEARN_RECURRENT, "navigation-2", 400_000, seeds, tmp_path)
     assert out["normalised_score"].mean() >= 0.4, out
