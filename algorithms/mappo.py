@@ -311,7 +311,8 @@ class PPONet(nn.Module):
 
 class RecurrentPPONet(nn.Module):
     """The reference's recurrent actor/critic (R_Actor, R_Critic): the MLP of `PPONet`, a GRU
-    (orthogonal weights of gain 1, zero biases), LayerNorm on its output, the output layer.
+    (each gate's weights a block of an orthogonal matrix of the three stacked, as the
+    reference's, zero biases), LayerNorm on its output, the output layer.
     `(h [..., rnn_hidden], x [..., D]) -> (h', out [..., out])`."""
 
     features: Sequence[int]
@@ -326,7 +327,7 @@ class RecurrentPPONet(nn.Module):
         x = norm(x)
         for f in self.features:
             x = norm(nn.relu(nn.Dense(f, kernel_init=networks.orthogonal(math.sqrt(2.0)))(x)))
-        ortho = networks.orthogonal(1.0)  # the reference's orthogonal_ GRU weights, per gate here
+        ortho = networks.orthogonal_gate(3)  # blocks of the reference's orthogonal stacked weights
         h, y = nn.GRUCell(self.rnn_hidden, kernel_init=ortho, recurrent_kernel_init=ortho)(h, x)
         return h, nn.Dense(self.out, kernel_init=networks.orthogonal(self.out_gain))(norm(y))
 

@@ -63,6 +63,24 @@ def orthogonal(scale: float = 1.0) -> nn.initializers.Initializer:
     return init
 
 
+def orthogonal_gate(gates: int, scale: float = 1.0) -> nn.initializers.Initializer:
+    """One gate's kernel `[in, hidden]` of a recurrent cell whose `gates` kernels the
+    reference stacks into one matrix and initialises orthogonal as a whole (PyTorch's
+    `orthogonal_` on `nn.GRU`'s `[3 hidden, in]` weights): `hidden` columns of an
+    orthogonal `[in, gates * hidden]` matrix, so each gate is distributed as one block of
+    the stacked matrix (of about `1 / sqrt(gates)` the gain of an orthogonal matrix of its
+    own when `gates * hidden >= in`). flax draws each gate from a key of its own, so the
+    gates are independent blocks, not blocks of one matrix."""
+
+    def init(key, shape, dtype=jnp.float32):
+        if len(shape) != 2:
+            raise ValueError(f"orthogonal_gate: expected a 2-D kernel shape, got {shape}")
+        rows, cols = shape
+        return orthogonal(scale)(key, (rows, gates * cols), dtype)[:, :cols]
+
+    return init
+
+
 class RecurrentQ(nn.Module):
     """A recurrent action-value network, EPyMARL's `RNNAgent`: Dense -> ReLU
     -> GRUCell -> Dense. One step: `(h [..., hidden], x [..., in]) -> (h'

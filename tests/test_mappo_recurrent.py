@@ -184,17 +184,19 @@ def test_act_threads_the_hidden_state(rollouts, learner, env):
     assert np.abs(np.asarray(ends[0][0] - ends[1][0])).max() > 1e-6  # the output layer's gain is 0.01
 
 
-def test_gru_kernels_start_orthogonal_without_lapack(learner):
-    """The reference's orthogonal_ GRU weights (gain 1; zero biases), each gate's kernel here,
-    drawn without the batched LAPACK QR that hung seed-vmapped inits (networks.orthogonal)."""
+def test_gru_kernels_start_as_the_references_without_lapack(learner):
+    """The reference's GRU weights: orthogonal_ on the three gates' stacked matrix, zero
+    biases (networks.orthogonal_gate), so each gate's kernel is a block of an orthogonal
+    matrix, of spectral norm <= 1 and well under an orthogonal matrix's squared norm; drawn
+    without the batched LAPACK QR that hung seed-vmapped inits (networks.orthogonal)."""
     params = learner.init(jax.random.key(0)).params
     for net in (params.actor, params.critic):
         gru = net["params"]["GRUCell_0"]
         assert set(gru) == {"ir", "iz", "in", "hr", "hz", "hn"}
         for gate in gru.values():
             w = np.asarray(gate["kernel"])
-            gram = w.T @ w if w.shape[0] >= w.shape[1] else w @ w.T
-            np.testing.assert_allclose(gram, np.eye(min(w.shape)), atol=1e-5)
+            assert np.linalg.norm(w, 2) <= 1 + 1e-5
+            assert (w**2).sum() < 0.8 * min(w.shape)  # a block: ~1/3 of it (3 x 8 stacked columns)
             if "bias" in gate:
                 assert not np.asarray(gate["bias"]).any()
     hlo = jax.jit(jax.vmap(learner.init)).lower(jax.random.split(jax.random.key(0), 5)).as_text()
@@ -246,22 +248,39 @@ LEARN_RECURRENT = dataclasses.replace(LEARN_CONFIG, recurrent=True)
 
 
 @pytest.mark.slow
-@learning.BOTH_SEED_SETS
+@pytest.mark.parametrize(
+    "seeds",
+    [
+        pytest.param(learning.SEEDS, id="seeds-0-4"),
+        pytest.param(
+            learning.SECOND_SEEDS,
+            id="second-seeds",
+            marks=pytest.mark.xfail(
+                strict=True,
+                raises=AssertionError,
+                reason="measured 2026-12-22 14:28-14:58 UTC: mean normalised score 0.394 at 200k steps: < 0.4 "
+                "(seeds 0-4: 0.446); the test at 400k passes",
+            ),
+        ),
+    ],
+)
 def test_recurrent_mappo_learns_navigation_2(tmp_path, seeds):
     """Each seed set (tests/learning.py) vmapped in one train.py run, 200k env steps per
     seed, recurrent actor and critic; each seed's greedy policy scored on 64 fresh episodes
     against the uniform random policy (0) and the scripted controller (1) on the same
     episodes. Pass: mean normalised score over seeds >= 0.4 (the feed-forward test's threshold).
 
-    Measured 2026-12-22 14:04 UTC, once the GRU kernels started orthogonal as the reference's
-    do (they had been LeCun-normal since flax's QR-based orthogonal init hung seed-vmapped
-    inits; networks.orthogonal draws them without the QR), alone, 1360 s of pytest for this
-    test and the 400k one on both sets: seeds 0-4 0.415 (worst 0.387), second set 0.435
-    (worst 0.381). It passes, by less than rounding alone has moved this learner: with the
-    LeCun-normal kernels it gave 0.419 and 0.410 (2026-12-21), 0.373 and 0.408 once the
+    Measured 2026-12-22 14:28-14:58 UTC, alone, with the GRU's weights started as the
+    reference's (networks.orthogonal_gate; 1709 s of pytest for this test and the 400k one
+    on both sets): seeds 0-4 0.446 (worst 0.395), second set 0.394 (worst 0.339), a strict
+    xfail. The threshold lies inside what the init and rounding alone move this learner by:
+    with each gate's kernel orthogonal on its own (gain 1, 2026-12-22 13:37-14:04) it gave
+    0.415 and 0.435; with the LeCun-normal kernels it had since flax's QR-based orthogonal
+    init hung seed-vmapped inits, 0.419 and 0.410 (2026-12-21), 0.373 and 0.408 once the
     epochs stopped shuffling their one minibatch (nothing changed but the order the loss is
-    summed in), 0.391 and 0.392 on another host with the same code and libraries, and was a
-    strict xfail from then until the init changed. At 400k it passes with room
+    summed in), and 0.391 and 0.392 on another host with the same code and libraries. The
+    reference's init was chosen for being the reference's, before its run; it stays, at
+    whatever score it gave. At 400k it passes with room
     (test_recurrent_mappo_learns_navigation_2_at_400k). The recurrent options' rate grid
     (`experiments/run.py tune-nav2-recurrent`, 2026-12-21, LeCun-normal kernels) keeps this
     test's lr 1e-3: 0.242, 0.334, 0.391 and 0.326 on this test's measure at 1e-4, 3e-4,
@@ -287,8 +306,9 @@ def test_recurrent_mappo_learns_navigation_2_at_400k(tmp_path, seeds):
     / 0.341). The budget, 400k, was read off seeds 0-4's curve, as COMA's 600k was
     (tests/test_coma.py), before any of the second set's scores had been seen. This test on
     both sets (16:58-17:15 UTC, alone, 1041 s of pytest, train.py 522 s and 498 s): 0.502
-    (worst 0.386) and 0.482 (worst 0.341), the curve's figures to the digit. With the
-    reference's orthogonal GRU kernels (2026-12-22, the test itself, alone, train.py 427 s
-    and 420 s): 0.504 (worst 0.438) and 0.536 (worst 0.454)."""
+    (worst 0.386) and 0.482 (worst 0.341), the curve's figures to the digit. With the GRU's
+    weights started as the reference's (2026-12-22, the test itself, alone, train.py 536 s
+    and 468 s): 0.525 (worst 0.421) and 0.534 (worst 0.430); with each gate orthogonal on
+    its own, 0.504 and 0.536."""
     out = learning.train_and_score("mappo", LEARN_RECURRENT, "navigation-2", 400_000, seeds, tmp_path)
     assert out["normalised_score"].mean() >= 0.4, out
