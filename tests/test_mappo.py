@@ -157,7 +157,7 @@ def test_orthogonal_init_is_flaxs_without_a_qr():
 def test_orthogonal_gate_is_a_block_of_the_stacked_orthogonal_matrix():
     """PyTorch's orthogonal_ on a GRU's [3 H, in] weights, read one gate at a time: a gate's
     kernel is H columns of an orthogonal [in, 3 H] matrix, so over draws its squared norm
-    averages min(in, 3 H) / 3, a third of an orthogonal [in, H]'s when 3 H >= in."""
+    averages min(in, 3 H) / 3, a third of an orthogonal [in, H]'s when in <= H."""
     from algorithms import networks
 
     key = jax.random.key(3)
@@ -167,7 +167,7 @@ def test_orthogonal_gate_is_a_block_of_the_stacked_orthogonal_matrix():
     for shape in [(64, 64), (200, 32)]:  # 3 H above and below in
         keys = jax.random.split(key, 300)
         w = jax.vmap(lambda k, s=shape: networks.orthogonal_gate(3)(k, s))(keys)
-        expected = min(shape[0], 3 * shape[1]) * shape[1] / (3 * shape[1])
+        expected = min(shape[0], 3 * shape[1]) / 3
         np.testing.assert_allclose(float((w**2).sum((1, 2)).mean()), expected, rtol=0.02)
         assert float(jnp.linalg.norm(w[0], 2)) <= 1 + 1e-5
 

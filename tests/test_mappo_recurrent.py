@@ -196,7 +196,7 @@ def test_gru_kernels_start_as_the_references_without_lapack(learner):
         for gate in gru.values():
             w = np.asarray(gate["kernel"])
             assert np.linalg.norm(w, 2) <= 1 + 1e-5
-            assert (w**2).sum() < 0.8 * min(w.shape)  # a block: ~1/3 of it (3 x 8 stacked columns)
+            assert (w**2).sum() < 0.8 * min(w.shape)  # a block's: in / 3, 1/3 to 2/3 of it here
             if "bias" in gate:
                 assert not np.asarray(gate["bias"]).any()
     hlo = jax.jit(jax.vmap(learner.init)).lower(jax.random.split(jax.random.key(0), 5)).as_text()
