@@ -69,8 +69,8 @@ def orthogonal_gate(gates: int, scale: float = 1.0) -> nn.initializers.Initializ
     `orthogonal_` on `nn.GRU`'s `[3 hidden, in]` weights): `hidden` columns of an
     orthogonal `[in, gates * hidden]` matrix, so each gate is distributed as one block of
     the stacked matrix (of about `1 / sqrt(gates)` the gain of an orthogonal matrix of its
-    own when `in <= hidden`, as in the recurrent learners). flax draws each gate from a key of its own, so the
-    gates are independent blocks, not blocks of one matrix."""
+    own when `in <= hidden`, as in the recurrent learners). flax draws each gate from a key
+    of its own, so the gates are independent blocks, not blocks of one matrix."""
 
     def init(key, shape, dtype=jnp.float32):
         if len(shape) != 2:
