@@ -57,6 +57,14 @@ def leaves_equal(a, b) -> bool:
     return len(la) == len(lb) and all(np.array_equal(raw(x), raw(y)) for x, y in zip(la, lb))
 
 
+def seed_vmapped_init_calls_lapack(learner, seeds: int = 5) -> bool:
+    """`learner.init` vmapped over seeds lowers to a LAPACK call (a QR, say): jaxlib's batched
+    CPU LAPACK calls deadlocked seed-vmapped inits on 2 cores (networks.orthogonal)."""
+    keys = jax.random.split(jax.random.key(0), seeds)
+    hlo = jax.jit(jax.vmap(learner.init)).lower(keys).as_text()
+    return "geqrf" in hlo or "lapack" in hlo.lower()
+
+
 def kill_at_second_save(monkeypatch, cfg: train.TrainConfig, algo_cfg) -> list[int]:
     """Runs `train.main(cfg, algo_cfg)` and kills it (KeyboardInterrupt) while
     it saves its second checkpoint, so that chunk is logged but not saved.

@@ -175,8 +175,7 @@ def test_orthogonal_gate_is_a_block_of_the_stacked_orthogonal_matrix():
 def test_seed_vmapped_init_runs_no_lapack_factorisation(learner):
     # A batched CPU LAPACK QR (flax's orthogonal init) vmapped over seeds hung a
     # 5-seed run on 2 cores (networks.orthogonal).
-    hlo = jax.jit(jax.vmap(learner.init)).lower(jax.random.split(jax.random.key(0), 5)).as_text()
-    assert "geqrf" not in hlo and "lapack" not in hlo.lower()
+    assert not runs.seed_vmapped_init_calls_lapack(learner)
 
 
 def test_registered():

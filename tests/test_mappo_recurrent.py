@@ -199,8 +199,7 @@ def test_gru_kernels_start_as_the_references_without_lapack(learner):
             assert (w**2).sum() < 0.8 * min(w.shape)  # a block's: in / 3, 1/3 to 2/3 of it here
             if "bias" in gate:
                 assert not np.asarray(gate["bias"]).any()
-    hlo = jax.jit(jax.vmap(learner.init)).lower(jax.random.split(jax.random.key(0), 5)).as_text()
-    assert "geqrf" not in hlo and "lapack" not in hlo.lower()
+    assert not runs.seed_vmapped_init_calls_lapack(learner)
 
 
 @pytest.mark.parametrize(

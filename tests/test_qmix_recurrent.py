@@ -126,8 +126,7 @@ def test_smoke_vmapped_losses_finite_and_params_move(trained):
 
 def test_seed_vmapped_init_runs_no_lapack_factorisation(learner):
     # Orthogonal GRU init (a QR) vmapped over seeds deadlocked jaxlib's CPU LAPACK (networks.RecurrentQ).
-    hlo = jax.jit(jax.vmap(learner.init)).lower(jax.random.split(jax.random.key(0), 5)).as_text()
-    assert "geqrf" not in hlo and "lapack" not in hlo.lower()
+    assert not runs.seed_vmapped_init_calls_lapack(learner)
 
 
 def test_act_threads_the_carry(learner, env, trained):
