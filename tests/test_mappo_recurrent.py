@@ -281,9 +281,10 @@ def test_recurrent_mappo_learns_navigation_2(tmp_path, seeds):
     reference's init was chosen for being the reference's, before its run; it stays, at
     whatever score it gave. At 400k it passes with room
     (test_recurrent_mappo_learns_navigation_2_at_400k). The recurrent options' rate grid
-    (`experiments/run.py tune-nav2-recurrent`, 2026-12-21, LeCun-normal kernels) keeps this
-    test's lr 1e-3: 0.242, 0.334, 0.391 and 0.326 on this test's measure at 1e-4, 3e-4,
-    1e-3 and 3e-3 (seeds 0-4; experiments/TUNING.md). At the feed-forward test's earlier
+    (`experiments/run.py tune-nav2-recurrent`; experiments/TUNING.md) keeps this test's lr
+    1e-3: on this test's measure at 1e-4, 3e-4, 1e-3 and 3e-3 (seeds 0-4) 0.242, 0.334,
+    0.391 and 0.326 with the LeCun-normal kernels (2026-12-21), 0.242, 0.245, 0.446 and
+    0.304 with the reference's init (2026-12-22 15:32-15:54 UTC, alone). At the feed-forward test's earlier
     setting (lr 7e-4, 16 x 25 steps, 15 epochs) it gave 0.337 and 0.340 (2026-12-14 and 18).
     navigation-2's observation is the whole state the robot needs, so the GRU has nothing to
     remember and costs sample efficiency here (the feed-forward learner at the same settings:
