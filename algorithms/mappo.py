@@ -237,19 +237,29 @@ def gae(reward, value, next_value, terminated, done, gamma, lam):
     return adv, adv + value
 
 
+MAX_UNROLL = 32
+"""Longest chunk `unroll` unrolls in full; longer ones loop, as compile time grows with the
+unrolled length (the reference's data_chunk_length is 10)."""
+
+
 def unroll(cell, stored, inputs, start, restart):
     """`cell(h, x) -> (h, y)` over time-major sequences: `stored [L, B, H]` the hidden states
     stored at collection, `inputs [L, B, ...]`, `start` and `restart [L, B]` bool; returns
     `y [L, B, ...]`. The state entering step t is `stored[t]` where `restart[t]` (a chunk's first
     step), zero where `start[t]` (an episode begins: the reference's masks), else the state the
-    cell returned at t - 1; gradients flow through the chain, not into the stored states."""
+    cell returned at t - 1; gradients flow through the chain, not into the stored states.
+
+    A chunk of up to `MAX_UNROLL` steps is unrolled in full, not looped: on CPU the recurrent
+    learning test's configuration trains 1.3 times as fast (benchmarks/RESULTS.md, "Recurrent
+    MAPPO's chunks unrolled"); the sums are the same up to float32 rounding."""
 
     def step(h, x):
         h_stored, inp, s, r = x
         h = jnp.where(r[..., None], h_stored, jnp.where(s[..., None], 0.0, h))
         return cell(h, inp)
 
-    _, y = jax.lax.scan(step, jnp.zeros_like(stored[0]), (stored, inputs, start, restart))
+    xs = (stored, inputs, start, restart)
+    _, y = jax.lax.scan(step, jnp.zeros_like(stored[0]), xs, unroll=stored.shape[0] <= MAX_UNROLL)
     return y
 
 

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import dataclasses
 
+import flax.linen as nn
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -24,18 +25,50 @@ from test_mappo import LEARN_CONFIG
 # -- the unroll on a hand-made sequence -----------------------------------------
 
 
+# A counter cell, h' = h + x, y = h': one sequence (column 0) restarts from its stored state 10
+# at step 0 and starts an episode at step 2; column 1 restarts from stored states at steps 0
+# and 3 (a chunk crossing into another rollout) and never starts an episode.
+COUNTER = (
+    lambda h, x: (h + x, h + x),
+    jnp.array([[10.0, 5.0], [99.0, 99.0], [0.0, 99.0], [99.0, 7.0]])[..., None],  # stored [L=4, B=2, H=1]
+    jnp.ones((4, 2, 1)),
+    jnp.array([[False, False], [False, False], [True, False], [False, False]]),  # start
+    jnp.array([[True, True], [False, False], [False, False], [False, True]]),  # restart
+)
+# column 0: 10 + 1 = 11, 12, then zeroed: 0 + 1 = 1, 2 (stored 99s never read)
+# column 1: 5 + 1 = 6, 7, 8, then the stored 7: 7 + 1 = 8
+COUNTER_Y = [[11.0, 6.0], [12.0, 7.0], [1.0, 8.0], [2.0, 8.0]]
+
+
 def test_unroll_resets_hand_worked():
-    """A counter cell, h' = h + x, y = h': one sequence (column 0) restarts from its stored
-    state 10 at step 0 and starts an episode at step 2; column 1 restarts from stored states at
-    steps 0 and 3 (a chunk crossing into another rollout) and never starts an episode."""
-    stored = jnp.array([[10.0, 5.0], [99.0, 99.0], [0.0, 99.0], [99.0, 7.0]])[..., None]  # [L=4, B=2, H=1]
-    x = jnp.ones((4, 2, 1))
-    start = jnp.array([[False, False], [False, False], [True, False], [False, False]])
-    restart = jnp.array([[True, True], [False, False], [False, False], [False, True]])
-    y = mappo.unroll(lambda h, x: (h + x, h + x), stored, x, start, restart)
-    # column 0: 10 + 1 = 11, 12, then zeroed: 0 + 1 = 1, 2 (stored 99s never read)
-    # column 1: 5 + 1 = 6, 7, 8, then the stored 7: 7 + 1 = 8
-    np.testing.assert_array_equal(y[..., 0], [[11.0, 6.0], [12.0, 7.0], [1.0, 8.0], [2.0, 8.0]])
+    np.testing.assert_array_equal(mappo.unroll(*COUNTER)[..., 0], COUNTER_Y)
+
+
+def test_unroll_loops_past_max_unroll(monkeypatch):
+    """Chunks up to MAX_UNROLL steps are unrolled in full, longer ones looped: both give the
+    hand-worked counter above, and a GRU's outputs agree to float32 rounding."""
+    gru = nn.GRUCell(8)
+    k = jax.random.split(jax.random.key(0), 3)
+    params = gru.init(k[0], jnp.zeros((3, 8)), jnp.zeros((3, 5)))
+    seq = (jax.random.normal(k[1], (12, 3, 8)), jax.random.normal(k[2], (12, 3, 5)))
+    seq_start, seq_restart = jnp.zeros((12, 3), bool).at[5, 1].set(True), jnp.zeros((12, 3), bool).at[0].set(True)
+
+    def both():
+        return (
+            mappo.unroll(*COUNTER),
+            mappo.unroll(lambda h, x: gru.apply(params, h, x), *seq, seq_start, seq_restart),
+        )
+
+    def loops() -> bool:
+        return "while" in jax.jit(lambda: mappo.unroll(*COUNTER)).lower().as_text()
+
+    unrolled, unrolled_loops = both(), loops()
+    monkeypatch.setattr(mappo, "MAX_UNROLL", 3)  # both sequences now longer: looped
+    looped, looped_loops = both(), loops()
+    assert not unrolled_loops and looped_loops
+    np.testing.assert_array_equal(looped[0], unrolled[0])
+    np.testing.assert_array_equal(unrolled[0][..., 0], COUNTER_Y)
+    np.testing.assert_allclose(looped[1], unrolled[1], atol=1e-6)
 
 
 # -- the learner on an env ------------------------------------------------------
@@ -257,8 +290,8 @@ LEARN_RECURRENT = dataclasses.replace(LEARN_CONFIG, recurrent=True)
             marks=pytest.mark.xfail(
                 strict=True,
                 raises=AssertionError,
-                reason="measured 2026-12-22 14:28-14:58 UTC: mean normalised score 0.394 at 200k steps: < 0.4 "
-                "(seeds 0-4: 0.446); the test at 400k passes",
+                reason="measured 2026-12-22 16:12-16:36 UTC: mean normalised score 0.395 at 200k steps: < 0.4 "
+                "(seeds 0-4: 0.406); the test at 400k passes",
             ),
         ),
     ],
@@ -269,10 +302,11 @@ def test_recurrent_mappo_learns_navigation_2(tmp_path, seeds):
     against the uniform random policy (0) and the scripted controller (1) on the same
     episodes. Pass: mean normalised score over seeds >= 0.4 (the feed-forward test's threshold).
 
-    Measured 2026-12-22 14:28-14:58 UTC, alone, with the GRU's weights started as the
-    reference's (networks.orthogonal_gate; 1709 s of pytest for this test and the 400k one
-    on both sets): seeds 0-4 0.446 (worst 0.395), second set 0.394 (worst 0.339), a strict
-    xfail. The threshold lies inside what the init and rounding alone move this learner by:
+    Measured 2026-12-22 16:12-16:36 UTC, alone, with the chunks unrolled in full
+    (mappo.unroll; 1448 s of pytest for this test and the 400k one on both sets): seeds 0-4
+    0.406 (worst 0.326), second set 0.395 (worst 0.349), a strict xfail. Looped, the same
+    day (14:28-14:58, 1709 s), the same sums in another rounding: 0.446 (0.395) and 0.394
+    (0.339). The threshold lies inside what the init and rounding alone move this learner by:
     with each gate's kernel orthogonal on its own (gain 1, 2026-12-22 13:37-14:04) it gave
     0.415 and 0.435; with the LeCun-normal kernels it had since flax's QR-based orthogonal
     init hung seed-vmapped inits, 0.419 and 0.410 (2026-12-21), 0.373 and 0.408 once the
@@ -284,8 +318,9 @@ def test_recurrent_mappo_learns_navigation_2(tmp_path, seeds):
     (`experiments/run.py tune-nav2-recurrent`; experiments/TUNING.md) keeps this test's lr
     1e-3: on this test's measure at 1e-4, 3e-4, 1e-3 and 3e-3 (seeds 0-4) 0.242, 0.334,
     0.391 and 0.326 with the LeCun-normal kernels (2026-12-21), 0.242, 0.245, 0.446 and
-    0.304 with the reference's init (2026-12-22 15:32-15:54 UTC, alone). At the feed-forward test's earlier
-    setting (lr 7e-4, 16 x 25 steps, 15 epochs) it gave 0.337 and 0.340 (2026-12-14 and 18).
+    0.304 with the reference's init (2026-12-22 15:32-15:54 UTC, alone, chunks looped). At
+    the feed-forward test's earlier setting (lr 7e-4, 16 x 25 steps, 15 epochs) it gave 0.337
+    and 0.340 (2026-12-14 and 18).
     navigation-2's observation is the whole state the robot needs, so the GRU has nothing to
     remember and costs sample efficiency here (the feed-forward learner at the same settings:
     0.461 and 0.429, tests/test_mappo.py); the recurrent option is for partially observable
@@ -309,6 +344,7 @@ def test_recurrent_mappo_learns_navigation_2_at_400k(tmp_path, seeds):
     (worst 0.386) and 0.482 (worst 0.341), the curve's figures to the digit. With the GRU's
     weights started as the reference's (2026-12-22, the test itself, alone, train.py 536 s
     and 468 s): 0.525 (worst 0.421) and 0.534 (worst 0.430); with each gate orthogonal on
-    its own, 0.504 and 0.536."""
+    its own, 0.504 and 0.536. With the chunks unrolled in full (2026-12-22 16:12-16:36 UTC,
+    alone, train.py 467 s and 432 s): 0.521 (worst 0.470) and 0.491 (worst 0.433)."""
     out = learning.train_and_score("mappo", LEARN_RECURRENT, "navigation-2", 400_000, seeds, tmp_path)
     assert out["normalised_score"].mean() >= 0.4, out
