@@ -53,22 +53,19 @@ def test_unroll_loops_past_max_unroll(monkeypatch):
     seq = (jax.random.normal(k[1], (12, 3, 8)), jax.random.normal(k[2], (12, 3, 5)))
     seq_start, seq_restart = jnp.zeros((12, 3), bool).at[5, 1].set(True), jnp.zeros((12, 3), bool).at[0].set(True)
 
-    def both():
-        return (
-            mappo.unroll(*COUNTER),
-            mappo.unroll(lambda h, x: gru.apply(params, h, x), *seq, seq_start, seq_restart),
-        )
+    def run():  # the counter's outputs, whether its unroll lowers to a loop, the GRU's outputs
+        loops = "while" in jax.jit(lambda: mappo.unroll(*COUNTER)).lower().as_text()
+        gru_y = mappo.unroll(lambda h, x: gru.apply(params, h, x), *seq, seq_start, seq_restart)
+        return mappo.unroll(*COUNTER)[..., 0], loops, gru_y
 
-    def loops() -> bool:
-        return "while" in jax.jit(lambda: mappo.unroll(*COUNTER)).lower().as_text()
-
-    unrolled, unrolled_loops = both(), loops()
+    counter, loops, unrolled = run()
+    assert not loops
+    np.testing.assert_array_equal(counter, COUNTER_Y)
     monkeypatch.setattr(mappo, "MAX_UNROLL", 3)  # both sequences now longer: looped
-    looped, looped_loops = both(), loops()
-    assert not unrolled_loops and looped_loops
-    np.testing.assert_array_equal(looped[0], unrolled[0])
-    np.testing.assert_array_equal(unrolled[0][..., 0], COUNTER_Y)
-    np.testing.assert_allclose(looped[1], unrolled[1], atol=1e-6)
+    counter, loops, looped = run()
+    assert loops
+    np.testing.assert_array_equal(counter, COUNTER_Y)
+    np.testing.assert_allclose(looped, unrolled, atol=1e-6)
 
 
 # -- the learner on an env ------------------------------------------------------
