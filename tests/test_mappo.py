@@ -17,7 +17,7 @@ import eval as eval_script
 import learning
 import runs
 import train
-from algorithms import ippo, mappo
+from algorithms import ippo, mappo, networks
 from mamujoco_tasks import make
 
 # -- the clipped surrogate ---------------------------------------------------
@@ -142,8 +142,6 @@ def learner(env):
 def test_orthogonal_init_is_flaxs_without_a_qr():
     import flax.linen as nn
 
-    from algorithms import networks
-
     key = jax.random.key(7)
     for shape in [(10, 4), (4, 10), (64, 64), (70, 5)]:
         w = networks.orthogonal(1.4)(key, shape)
@@ -158,8 +156,6 @@ def test_orthogonal_gate_is_a_block_of_the_stacked_orthogonal_matrix():
     """PyTorch's orthogonal_ on a GRU's [3 H, in] weights, read one gate at a time: a gate's
     kernel is H columns of an orthogonal [in, 3 H] matrix, so over draws its squared norm
     averages min(in, 3 H) / 3, a third of an orthogonal [in, H]'s when in <= H."""
-    from algorithms import networks
-
     key = jax.random.key(3)
     np.testing.assert_array_equal(
         networks.orthogonal_gate(3)(key, (16, 8)), networks.orthogonal()(key, (16, 24))[:, :8]
