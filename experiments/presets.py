@@ -235,14 +235,16 @@ CPU_RATE: dict[str, tuple[int, dict[str, float]]] = {
 }
 """family -> (reference agent count, algo -> training env steps/s summed over 5 seeds)."""
 RECURRENT_RATE: dict[str, dict[str, float]] = {
-    "navigation": {"rps": 319.0, "iql": 550.0, "qmix": 528.0, "mappo": 1183.0},
+    "navigation": {"rps": 319.0, "iql": 550.0, "qmix": 528.0, "mappo": 1551.0},
 }
 """family -> algo -> training env steps/s summed over 5 seeds with `recurrent=True`,
 at CPU_RATE's agent count, from the same benchmark with `--overrides recurrent=True`
 (MAPPO's also `num_envs=64 rollout_len=25`, the batch its recurrent test and grid
 run): R-PS's alone ("Recurrent R-PS", 2026-12-21), the others' at load 4, beside two
-training runs ("Recurrent IQL, QMIX and MAPPO", 2026-12-21). A GRU learner
-trains 1.5 to 3.5 times slower than its feed-forward self."""
+training runs ("Recurrent IQL, QMIX and MAPPO", 2026-12-21). MAPPO's is that rate,
+1,183, times the speed-up of its unrolled chunks, 1.31 (1,969 against 1,502, unrolled
+against looped in one sitting: "Recurrent MAPPO's chunks unrolled"). The value
+learners with a GRU train 2.9 to 3.6 times slower than without."""
 EVAL_RATE: dict[str, float] = {"navigation": 3724.0, "coverage": 12260.0, "foraging": 1326.0}
 """family -> bare env steps/s at the reference agent count and a 5-seed batch (the
 lowest of the family's bare-env rates in the same benchmark table): greedy
