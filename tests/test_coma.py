@@ -302,7 +302,8 @@ def test_coma_learns_navigation_2(tmp_path, seeds):
     0.299). The grid's own score of that rate, 0.40 on train.py's last evaluation (32 other
     episodes per seed), is as close to the threshold from above. Before the grid, at lr 1e-3
     and critic 5e-4 (2026-12-15, train.py 229 s and 249 s at load 4-6): seeds 0-4 mean 0.387
-    (worst 0.351), second set 0.374 (worst 0.327).
+    (worst 0.351), second set 0.374 (worst 0.327). On 20 more seeds drawn by the second
+    set's rule (2026-12-23, experiments/LEARNING.md): 0.371, 95% interval [0.345, 0.396].
 
     The settings tried, on seeds 0-4 scored on the episodes of keys folded with the last
     iteration (this test's first scoring, through train.py with log_every 10k), mean

@@ -303,8 +303,10 @@ def test_recurrent_mappo_learns_navigation_2(tmp_path, seeds):
     (mappo.unroll; 1448 s of pytest for this test and the 400k one on both sets): seeds 0-4
     0.406 (worst 0.326), second set 0.395 (worst 0.349), a strict xfail. Looped, the same
     day (14:28-14:58, 1709 s), the same sums in another rounding: 0.446 (0.395) and 0.394
-    (0.339). The threshold lies inside what the init and rounding alone move this learner by:
-    with each gate's kernel orthogonal on its own (gain 1, 2026-12-22 13:37-14:04) it gave
+    (0.339). On 20 more seeds drawn by the second set's rule (2026-12-23,
+    experiments/LEARNING.md): 0.391, 95% interval [0.368, 0.413]. The threshold lies inside
+    what the init and rounding alone move this learner by: with each gate's kernel
+    orthogonal on its own (gain 1, 2026-12-22 13:37-14:04) it gave
     0.415 and 0.435; with the LeCun-normal kernels it had since flax's QR-based orthogonal
     init hung seed-vmapped inits, 0.419 and 0.410 (2026-12-21), 0.373 and 0.408 once the
     epochs stopped shuffling their one minibatch (nothing changed but the order the loss is
