@@ -382,7 +382,9 @@ def test_learns_coverage_2x5(tmp_path, seeds):
     Since 2026-12-21 the defaults (hidden 128) at lr 1e-3, tune-cov2x5-hitmac's best rate:
     second set mean 0.614 (worst 0.426), train.py 1778 s beside two training runs; seeds
     0-4 0.416 (worst -0.096, seed 4), train.py 1442 s beside two runs, the figures the
-    grid's run of this setting gives on this measure.
+    grid's run of this setting gives on this measure. On 20 more seeds drawn by the second
+    set's rule (2026-12-23, experiments/LEARNING.md): 0.522 [0.421, 0.607] (95% bootstrap),
+    every set of five >= 0.46, worst seed -0.091: the bar holds in expectation.
     About 20-30 minutes of train.py per seed set on this machine."""
     out = learning.train_and_score("hitmac", LEARN, "coverage-2x5", 900_000, seeds, tmp_path)
     assert out["normalised_score"].mean() >= 0.3, out
