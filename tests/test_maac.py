@@ -285,10 +285,12 @@ def test_maac_learns_navigation_2(tmp_path, seeds):
     HMaAC's bar, raised from 0.4 and 0.3 after the runs below so
     that a regression to the old defaults' level fails. Measured
     (2026-12-22, the two sets side by side, train.py 2037 and 2027 s): seeds
-    0-4 mean 0.909 (worst 0.887), second set 0.892 (worst 0.847). Until
-    2026-12-22 the defaults were batches of 1024 at one update per 16 env
-    steps: 0.682 (worst 0.650) and 0.647 (worst 0.587); before that the test
-    ran batch 128 at one per 16: 0.644 (worst 0.615) and 0.650 (worst 0.579)
-    on the two sets."""
+    0-4 mean 0.909 (worst 0.887), second set 0.892 (worst 0.847); on 20
+    more seeds drawn by the second set's rule (2026-12-23,
+    experiments/LEARNING.md) 0.902 [0.890, 0.915] (95% bootstrap), worst
+    seed 0.845. Until 2026-12-22 the defaults were batches of 1024 at one
+    update per 16 env steps: 0.682 (worst 0.650) and 0.647 (worst 0.587);
+    before that the test ran batch 128 at one per 16: 0.644 (worst 0.615)
+    and 0.650 (worst 0.579) on the two sets."""
     out = learning.train_and_score("maac", LEARN_CONFIG, "navigation-2", 200_000, seeds, tmp_path)
     assert out["normalised_score"].mean() >= 0.7 and out["normalised_score"].min() >= 0.4, out
