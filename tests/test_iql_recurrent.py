@@ -292,7 +292,9 @@ def test_recurrent_iql_learns_navigation_2(tmp_path, seeds):
 
     Measured 2026-12-21 at lr 3e-4: seeds 0-4 mean 0.705 (worst 0.698), the
     grid's run on this test's measure; the second set 0.702 (worst 0.652),
-    this test's body (635 s of train.py beside two grid runs). At the default
+    this test's body (635 s of train.py beside two grid runs); on 20 more
+    seeds drawn by the second set's rule (2026-12-24, experiments/LEARNING.md)
+    0.736 [0.721, 0.752] (95% bootstrap), worst seed 0.673. At the default
     lr 1e-4: seeds 0-4 (2026-12-14 16:39 UTC, load 1-1.4) mean 0.494, worst
     seed 0.382, train.py 490 s; the second set (2026-12-18, mujoco 4.1.0,
     load 1-2.7) mean 0.484, worst 0.396, train.py 703 s."""

@@ -193,7 +193,9 @@ def test_recurrent_qmix_learns_navigation_2(tmp_path, seeds):
 
     Measured 2026-12-21 at lr 1e-3: seeds 0-4 mean 0.727 (worst 0.689), the
     grid's run on this test's measure; the second set 0.686 (worst 0.577),
-    this test's body (847 s of train.py beside two grid runs). At the
+    this test's body (847 s of train.py beside two grid runs); on 20 more
+    seeds drawn by the second set's rule (2026-12-24, experiments/LEARNING.md)
+    0.682 [0.659, 0.705] (95% bootstrap), worst seed 0.591. At the
     default lr 1e-4 (2026-12-14, 560-606 s per set, load 1 to 4): 0.512
     (worst 0.489) and 0.543 (worst 0.485); the feed-forward learner's test
     (at its own grid's best, also 1e-3) gets 0.740 and 0.747."""
