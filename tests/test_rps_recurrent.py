@@ -236,7 +236,9 @@ def test_recurrent_rps_learns_navigation_2(tmp_path, seeds):
     scripted controller (1). Pass: mean normalised score >= 0.4, every seed >= 0.2.
     Measured 2026-12-21 18:00-18:29 UTC, the two sets side by side (train.py 1718 s
     and 1693 s, the default tests of this file beside them part of the time):
-    seeds 0-4 mean 0.614 (worst 0.594), the second set 0.608 (worst 0.570). The
+    seeds 0-4 mean 0.614 (worst 0.594), the second set 0.608 (worst 0.570); on 20
+    more seeds drawn by the second set's rule (2026-12-24, experiments/LEARNING.md)
+    0.621 [0.600, 0.641] (95% bootstrap), worst seed 0.531. The
     feed-forward heads at the same settings and measure: 0.631 (0.565) and 0.612
     (0.539), train.py 468 s and 483 s side by side."""
     out = learning.train_and_score("rps", LEARN_RECURRENT, "navigation-2", 200_000, seeds, tmp_path)
