@@ -245,8 +245,10 @@ def test_learns_navigation_2(tmp_path, seeds):
     episodes against random (0) and the scripted controller (1). Pass: mean
     >= 0.7 and every seed >= 0.4. Measured at lr 3e-4 (2026-12-21, both sets side by
     side, 1640 s of pytest each, load 2-3): seeds 0-4 mean 0.867, worst 0.752; second
-    seeds mean 0.855, worst 0.793. At the paper's lr 1e-4, the default, until then
-    (2026-12-14 15:20-15:48 UTC, load
+    seeds mean 0.855, worst 0.793; on 20 more seeds drawn by the second set's rule
+    (2026-12-24, experiments/LEARNING.md) 0.850 [0.819, 0.880] (95% bootstrap), worst
+    seed 0.723, 0.053 [0.021, 0.087] below MAAC's test on the same seeds. At the
+    paper's lr 1e-4, the default, until then (2026-12-14 15:20-15:48 UTC, load
     1.6-4): seeds 0-4 mean 0.745, worst 0.700 (train.py 801 s); second seeds
     mean 0.768, worst 0.698 (1442 s for both). On 2026-12-18 (a new machine, mujoco
     4.1.0, load 3.7-5.7): seeds 0-4 0.759, worst 0.735 (1488 s); second seeds 0.747,

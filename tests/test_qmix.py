@@ -139,8 +139,10 @@ def test_qmix_learns_navigation_2(tmp_path, seeds):
     fresh episodes against random (0) and the scripted controller (1). Pass:
     mean normalised score >= 0.5, every seed >= 0.3. Measured (2026-12-20
     22:31-22:54 UTC, load 4-5, beside two training runs): seeds 0-4 mean
-    0.740, worst 0.721 (629 s); second seeds mean 0.747, worst 0.615 (650 s). At lr
-    1e-4: 0.544 (worst 0.475) and 0.573 (worst 0.505)."""
+    0.740, worst 0.721 (629 s); second seeds mean 0.747, worst 0.615 (650 s); on 20
+    more seeds drawn by the second set's rule (2026-12-24, experiments/LEARNING.md)
+    0.754 [0.729, 0.777] (95% bootstrap), worst seed 0.612. At lr 1e-4: 0.544
+    (worst 0.475) and 0.573 (worst 0.505)."""
     out = learning.train_and_score("qmix", qmix.Config(lr=1e-3), "navigation-2", 200_000, seeds, tmp_path)
     assert out["normalised_score"].mean() >= 0.5, out
     assert out["normalised_score"].min() >= 0.3, out

@@ -416,7 +416,9 @@ def test_iql_learns_navigation_2(tmp_path, seeds):
     fresh episodes. Pass: mean normalised score >= 0.5, every seed >= 0.3.
     Measured (2026-12-20 21:51-22:05 UTC, load 5, beside two training runs):
     seeds 0-4 mean 0.798, worst 0.767 (374 s); second seeds mean 0.784, worst
-    0.716 (397 s). At the default lr 1e-4 the second seeds gave mean 0.673,
+    0.716 (397 s); on 20 more seeds drawn by the second set's rule (2026-12-24,
+    experiments/LEARNING.md) 0.778 [0.757, 0.797] (95% bootstrap), worst seed
+    0.671. At the default lr 1e-4 the second seeds gave mean 0.673,
     worst 0.567 (2026-12-14)."""
     out = learning.train_and_score("iql", iql.Config(lr=3e-4), "navigation-2", 200_000, seeds, tmp_path)
     assert out["normalised_score"].mean() >= 0.5, out
