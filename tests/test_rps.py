@@ -296,7 +296,9 @@ def test_rps_learns_small_foraging(tmp_path, seeds):
     0.613, worst 0.514; second set mean 0.528, worst 0.475. At lr 3e-4
     (2026-12-21): second set mean 0.689, worst 0.617 (train.py 1786 s,
     beside two grid runs); seeds 0-4 mean 0.779, worst 0.605
-    (train.py 2899 s, beside the default suite)."""
+    (train.py 2899 s, beside the default suite); on 20 more seeds drawn by
+    the second set's rule (2026-12-24, experiments/LEARNING.md) 0.715
+    [0.662, 0.768] (95% bootstrap), every seed >= 0.51."""
     cfg = rps.Config(num_roles=2, lr=3e-4)
     out = learning.train_and_score("rps", cfg, "foraging-small-2", 800_000, seeds, tmp_path)
     assert out["normalised_score"].mean() >= 0.5, out
