@@ -272,7 +272,10 @@ def test_learns_coverage_2x5(tmp_path, seeds):
     each): the same per-seed scores to three digits. All of that at the defaults' lr 1e-4;
     since 2026-12-21 at LEARN_COV's 1e-3: second set 0.658 (worst 0.641), train.py 1112 s
     beside two training runs; seeds 0-4 0.650 (worst 0.575), train.py 1070 s alone, the
-    figures tune-cov2x5's run of this setting gives on this measure."""
+    figures tune-cov2x5's run of this setting gives on this measure. On 20 more seeds
+    drawn by the second set's rule (2026-12-24, experiments/LEARNING.md) 0.665 [0.652,
+    0.679] (95% bootstrap), worst seed 0.614, 0.143 [0.062, 0.240] above HiT-MAC's
+    900k test on the same seeds."""
     out = learning.train_and_score("hmaac", LEARN_COV, "coverage-2x5", 200_000, seeds, tmp_path)
     assert out["normalised_score"].mean() >= 0.5, out
 
