@@ -335,6 +335,8 @@ def test_coma_learns_navigation_2_at_600k(tmp_path, seeds):
     clears 0.4 by more than the 0.05 that float rounding alone moves such a score
     (tests/test_mappo_recurrent.py), before any of the second set's scores had been seen.
     This test on both sets (16:07-16:22 UTC, 895 s of pytest, train.py 453 s and 415 s):
-    0.501 (worst 0.463) and 0.451 (worst 0.318), the curve's figures to the digit."""
+    0.501 (worst 0.463) and 0.451 (worst 0.318), the curve's figures to the digit. On 20
+    more seeds drawn by the second set's rule (2026-12-24, experiments/LEARNING.md) 0.491
+    [0.456, 0.523] (95% bootstrap), worst seed 0.337, every set of five >= 0.456."""
     out = learning.train_and_score("coma", LEARN, "navigation-2", 600_000, seeds, tmp_path)
     assert out["normalised_score"].mean() >= 0.4, out

@@ -344,6 +344,8 @@ def test_recurrent_mappo_learns_navigation_2_at_400k(tmp_path, seeds):
     weights started as the reference's (2026-12-22, the test itself, alone, train.py 536 s
     and 468 s): 0.525 (worst 0.421) and 0.534 (worst 0.430); with each gate orthogonal on
     its own, 0.504 and 0.536. With the chunks unrolled in full (2026-12-22 16:12-16:36 UTC,
-    alone, train.py 467 s and 432 s): 0.521 (worst 0.470) and 0.491 (worst 0.433)."""
+    alone, train.py 467 s and 432 s): 0.521 (worst 0.470) and 0.491 (worst 0.433). On 20
+    more seeds drawn by the second set's rule (2026-12-24, experiments/LEARNING.md) 0.501
+    [0.468, 0.532] (95% bootstrap), worst seed 0.357, every set of five >= 0.482."""
     out = learning.train_and_score("mappo", LEARN_RECURRENT, "navigation-2", 400_000, seeds, tmp_path)
     assert out["normalised_score"].mean() >= 0.4, out
