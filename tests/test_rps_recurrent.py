@@ -240,7 +240,8 @@ def test_recurrent_rps_learns_navigation_2(tmp_path, seeds):
     more seeds drawn by the second set's rule (2026-12-24, experiments/LEARNING.md)
     0.621 [0.600, 0.641] (95% bootstrap), worst seed 0.531. The
     feed-forward heads at the same settings and measure: 0.631 (0.565) and 0.612
-    (0.539), train.py 468 s and 483 s side by side."""
+    (0.539), train.py 468 s and 483 s side by side; on the 20 more seeds 0.616 [0.594,
+    0.638], 0.004 [-0.022, 0.031] below the GRU heads seed by seed."""
     out = learning.train_and_score("rps", LEARN_RECURRENT, "navigation-2", 200_000, seeds, tmp_path)
     s = out["normalised_score"]
     assert s.mean() >= 0.4 and s.min() >= 0.2, out
