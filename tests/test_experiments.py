@@ -295,6 +295,16 @@ def _runner(v: float):
     return {"w": jnp.full((64,), v), "key": jax.random.key(int(v))}
 
 
+# A damaged checkpoint's first failed read ends orbax's event loop while
+# tensorstore's other reads are still on their threads; each one finishing
+# after that reports "Event loop is closed" as an exception with nowhere to go.
+# The fall-back to the older checkpoint is the behaviour under test and is not
+# touched by it; the tests that damage checkpoints on purpose let it pass.
+_LATE_TENSORSTORE_READS = pytest.mark.filterwarnings(
+    r"ignore:Exception ignored in. None[\s\S]*Event loop is closed:pytest.PytestUnraisableExceptionWarning"
+)
+
+
 def _corrupt(directory: str, step: int) -> None:
     files = [f for f in glob.glob(os.path.join(directory, str(step), "**", "d", "*"), recursive=True)]
     assert files, os.listdir(os.path.join(directory, str(step)))
@@ -303,6 +313,7 @@ def _corrupt(directory: str, step: int) -> None:
             fh.truncate(8)
 
 
+@_LATE_TENSORSTORE_READS
 def test_damaged_latest_checkpoint_falls_back_to_the_newest_intact(tmp_path, capsys):
     import jax
 
@@ -337,6 +348,7 @@ def _tiny(tmp_path, steps: int) -> launch.RunSpec:
     )
 
 
+@_LATE_TENSORSTORE_READS
 def test_a_killed_grid_resumes_its_run_past_a_damaged_checkpoint(tmp_path, capsys):
     # A run killed at 1280 of its 2560 steps, resumed and killed again at 1920 (its checkpoints
     # at 640, 1280, 1920), the newest one damaged.
