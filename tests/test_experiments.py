@@ -450,8 +450,6 @@ def test_tiny_preset_through_local_ray(tmp_path):
 def test_update_time_is_a_positive_number(algo):
     import jax
 
-    if algo not in algorithms.ALGORITHMS:
-        pytest.skip(f"{algo} is not written yet")
     module = algorithms.get(algo)
     env = registry.make("foraging-3")
     learner = module.make_learner(module.Config(num_envs=2, batch_size=8, buffer_size=64), env)

@@ -15,10 +15,6 @@ from mamujoco_tasks.pettingzoo import ParallelEnv, parallel_env
 EPISODE = 6
 
 
-def _registered(name: str) -> bool:
-    return any(tid.rpartition("-v")[0] == name for tid in registry.registered_tasks())
-
-
 @pytest.fixture(scope="module")
 def nav():
     env = parallel_env("navigation-2", episode_length=EPISODE)
@@ -36,8 +32,6 @@ def nav_continuous():
 @pytest.mark.parametrize("continuous", [False, True], ids=["discrete", "continuous"])
 @pytest.mark.parametrize("name", ["navigation-2", "coverage-2x2", "foraging-2"])
 def test_parallel_api(name, continuous, request):
-    if not _registered(name):
-        pytest.skip(f"{name} is not registered yet (not in mamujoco_tasks.registry.registered_tasks())")
     if name == "navigation-2":
         env = request.getfixturevalue("nav_continuous" if continuous else "nav")
     else:

@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 import mamujoco_tasks as mt
-from mamujoco_tasks import registry, render
+from mamujoco_tasks import render
 from mamujoco_tasks.pettingzoo import parallel_env
 
 W, H = 160, 120
@@ -93,8 +93,6 @@ def test_batched_trajectory_index(nav):
 
 def _still_state(name):
     """A State of the task's shapes, zeros in the model's initial pose (no compile)."""
-    if name not in registry.ALIASES:
-        pytest.skip(f"{name} is not registered yet")
     env = mt.make(name, backend="native")
 
     def zero(x):

@@ -12,19 +12,12 @@ import pytest
 import mamujoco_tasks as mt
 from golden import regenerate as golden
 from mamujoco_tasks import physics as physics_lib
-from mamujoco_tasks import registry
 
 SMALLEST = ["navigation-2", "coverage-2x1", "foraging-2"]
 
 
-def _registered(task):
-    if task not in registry.ALIASES:
-        pytest.skip(f"{task} is not registered (its family is not in registry.TASKS yet)")
-
-
 @pytest.mark.parametrize("task", SMALLEST)
 def test_same_seed_same_episode_bit_identical(task):
-    _registered(task)
     stored = golden.load(task)
     # A fresh env, a fresh compilation: nothing shared with the cached replay.
     again = golden.rollout(mt.make(task, backend="native"), stored["actions"], int(stored["env_seed"]))
@@ -92,7 +85,6 @@ def test_one_env_stepped_from_several_threads_at_once():
 
 @pytest.mark.parametrize("task", SMALLEST)
 def test_seed_zero_is_an_ordinary_seed(task):
-    _registered(task)
     env = mt.make(task, backend="native")
     reset = jax.jit(env.reset)
     s0 = reset(jax.random.key(0))
@@ -111,7 +103,6 @@ def test_seed_zero_is_an_ordinary_seed(task):
 
 @pytest.mark.parametrize("task", SMALLEST)
 def test_different_seeds_give_different_scenes(task):
-    _registered(task)
     env = mt.make(task, backend="native")
     reset = jax.jit(env.reset)
     scenes = [reset(jax.random.key(seed)) for seed in range(4)]

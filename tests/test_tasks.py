@@ -7,7 +7,6 @@ import numpy as np
 import pytest
 
 import mamujoco_tasks as mt
-from mamujoco_tasks import registry
 
 
 def _scenes():
@@ -18,8 +17,6 @@ def _scenes():
 
 @pytest.mark.parametrize("name", _scenes())
 def test_reset_and_step_shapes(name):
-    if name not in registry.ALIASES:
-        pytest.skip(f"{name} is not registered")
     env = mt.make(name, backend="native")
     a = env.num_agents
     state = jax.jit(env.reset)(jax.random.key(0))

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 import mamujoco_tasks as mt
-from mamujoco_tasks import registry, wrappers
+from mamujoco_tasks import wrappers
 
 SMALLEST = ["navigation-2", "coverage-2x1", "foraging-2"]
 BATCH, LIMIT, BAD = 3, 3, 1  # three envs, a 3-step time limit, member 1 blows up
@@ -38,8 +38,6 @@ def blow_up(states):
 
 @pytest.fixture(scope="module", params=SMALLEST)
 def rig(request):
-    if request.param not in registry.ALIASES:
-        pytest.skip(f"{request.param} is not registered (its family is not in registry.TASKS yet)")
     return Rig(request.param)
 
 

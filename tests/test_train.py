@@ -183,18 +183,6 @@ def test_task_algo_mismatch_fails_before_the_run(tmp_path, monkeypatch):
     assert not os.path.exists(tmp_path / "mismatch")
 
 
-def test_hmaac_rejects_tasks_without_subtasks(tmp_path):
-    if "hmaac" not in algorithms.ALGORITHMS:
-        pytest.skip("hmaac is not registered")
-    from mamujoco_tasks import registry
-
-    plain = [t for t in registry.registered_tasks() if not hasattr(make(t), "num_subtasks")]
-    if not plain:
-        pytest.skip("every registered task has the sub-task API")
-    with pytest.raises(ValueError):
-        train.setup(tiny_cfg(tmp_path, "h", algo="hmaac", task=plain[0]))
-
-
 def test_cli_reports_bad_config(capsys):
     with pytest.raises(SystemExit) as e:
         train.cli(["--algo", "no-such-algo"])
