@@ -27,6 +27,7 @@ from __future__ import annotations
 import csv
 import dataclasses
 import functools
+import glob
 import importlib.metadata
 import json
 import math
@@ -451,6 +452,13 @@ class Setup(NamedTuple):
     run_dir: str
 
 
+def has_checkpoint(run_dir: str) -> bool:
+    """Whether `run_dir` kept a checkpoint (intact or not): a run killed before
+    its first save has none to resume from."""
+    d = os.path.join(run_dir, "checkpoints")
+    return os.path.isdir(d) and any(n.isdigit() for n in os.listdir(d))
+
+
 def setup(cfg: TrainConfig, algo_cfg: Any = None) -> Setup:
     """Resolves and checks both configs, builds env and learner, creates the
     run directory and writes config.json. Every config error is a ValueError
@@ -461,6 +469,10 @@ def setup(cfg: TrainConfig, algo_cfg: Any = None) -> Setup:
     schedule = make_schedule(cfg, learner.steps_per_iteration)
     if cfg.resume is not None:
         run_dir = cfg.resume
+        if not has_checkpoint(run_dir):
+            aside = sorted(glob.glob(os.path.join(run_dir, "checkpoints", "damaged-*")))
+            why = f"its damaged ones were set aside: {', '.join(aside)}" if aside else "killed before its first save"
+            raise ValueError(f"resume: {run_dir} holds no checkpoint to resume from ({why}); train it again")
     else:
         seeds = "-".join(map(str, run_seeds(cfg)))
         name = cfg.run_name or f"{cfg.task}__{cfg.algo}__s{seeds}__{time.strftime('%Y%m%d-%H%M%S')}"
@@ -557,7 +569,11 @@ def cli(argv: list[str]) -> None:
     except ValueError as e:
         print(f"error: {e}", file=sys.stderr)
         raise SystemExit(2) from e
-    run(s)
+    try:
+        run(s)
+    except common.DamagedCheckpointError as e:  # each one named on stderr as it was tried
+        print(f"error: resume: {e}", file=sys.stderr)
+        raise SystemExit(1) from e
 
 
 if __name__ == "__main__":

@@ -174,11 +174,6 @@ def _train_config(spec: RunSpec) -> train.TrainConfig:
     )
 
 
-def _has_checkpoint(run_dir: str) -> bool:
-    d = os.path.join(run_dir, "checkpoints")
-    return os.path.isdir(d) and any(n.isdigit() for n in os.listdir(d))
-
-
 def _setup(spec: RunSpec) -> train.Setup:
     """A fresh run, or the run directory's own run resumed from its newest
     intact checkpoint. A directory without a checkpoint (killed before its
@@ -192,7 +187,7 @@ def _setup(spec: RunSpec) -> train.Setup:
         same = dataclasses.replace(saved, progress=cfg.progress, total_steps=cfg.total_steps, resume=cfg.resume)
         if same != want_cfg or saved_algo != want_algo:
             raise ValueError(f"{spec.run_dir} holds a run of another config; move it away to run this one")
-        if _has_checkpoint(spec.run_dir):
+        if train.has_checkpoint(spec.run_dir):
             print(f"resuming {spec.run_dir}", flush=True)
             return train.setup(train.TrainConfig(resume=spec.run_dir, total_steps=spec.steps, progress=spec.progress))
         shutil.rmtree(spec.run_dir)

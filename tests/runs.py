@@ -1,9 +1,10 @@
 """Shared pieces of the learners' train.py tests: a tiny run's config, exact
-runner equality, equal logs, and a run killed while it writes its second
-checkpoint."""
+runner equality, equal logs, a run killed while it writes its second
+checkpoint, and damaged checkpoints."""
 
 from __future__ import annotations
 
+import glob
 import os
 
 import jax
@@ -13,6 +14,25 @@ import pytest
 
 import train
 from algorithms import common
+
+# A damaged checkpoint's first failed read ends orbax's event loop while
+# tensorstore's other reads are still on their threads; each one finishing
+# after that reports "Event loop is closed" as an exception with nowhere to go.
+# The fall-back to an older checkpoint (or the error naming them all) is the
+# behaviour under test and is not touched by it; the tests that damage
+# checkpoints on purpose let it pass.
+LATE_TENSORSTORE_READS = pytest.mark.filterwarnings(
+    r"ignore:Exception ignored in. None[\s\S]*Event loop is closed:pytest.PytestUnraisableExceptionWarning"
+)
+
+
+def damage_checkpoint(directory: str, step: int) -> None:
+    """Cuts every data file of checkpoint `step` under `directory` to 8 bytes."""
+    files = glob.glob(os.path.join(directory, str(step), "**", "d", "*"), recursive=True)
+    assert files, os.listdir(os.path.join(directory, str(step)))
+    for f in files:
+        with open(f, "r+b") as fh:
+            fh.truncate(8)
 
 
 def tiny_config(runs_dir, name: str, algo: str, **kw) -> train.TrainConfig:

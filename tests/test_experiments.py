@@ -6,7 +6,6 @@ from __future__ import annotations
 
 import dataclasses
 import functools
-import glob
 import os
 import re
 
@@ -14,6 +13,7 @@ import numpy as np
 import pytest
 
 import algorithms
+import runs
 import train
 from algorithms import common
 from experiments import launch, presets, stats, update_time
@@ -295,25 +295,7 @@ def _runner(v: float):
     return {"w": jnp.full((64,), v), "key": jax.random.key(int(v))}
 
 
-# A damaged checkpoint's first failed read ends orbax's event loop while
-# tensorstore's other reads are still on their threads; each one finishing
-# after that reports "Event loop is closed" as an exception with nowhere to go.
-# The fall-back to the older checkpoint is the behaviour under test and is not
-# touched by it; the tests that damage checkpoints on purpose let it pass.
-_LATE_TENSORSTORE_READS = pytest.mark.filterwarnings(
-    r"ignore:Exception ignored in. None[\s\S]*Event loop is closed:pytest.PytestUnraisableExceptionWarning"
-)
-
-
-def _corrupt(directory: str, step: int) -> None:
-    files = [f for f in glob.glob(os.path.join(directory, str(step), "**", "d", "*"), recursive=True)]
-    assert files, os.listdir(os.path.join(directory, str(step)))
-    for f in files:
-        with open(f, "r+b") as fh:
-            fh.truncate(8)
-
-
-@_LATE_TENSORSTORE_READS
+@runs.LATE_TENSORSTORE_READS
 def test_damaged_latest_checkpoint_falls_back_to_the_newest_intact(tmp_path, capsys):
     import jax
 
@@ -322,7 +304,7 @@ def test_damaged_latest_checkpoint_falls_back_to_the_newest_intact(tmp_path, cap
     for i in (1, 2, 3):
         c.save(i, _runner(float(i)))
     c.close()
-    _corrupt(d, 3)
+    runs.damage_checkpoint(d, 3)
     c = common.Checkpointer(d, create=False)
     runner, it = c.restore(jax.eval_shape(lambda: _runner(0.0)))
     assert it == 2 and float(runner["w"][0]) == 2.0
@@ -331,8 +313,8 @@ def test_damaged_latest_checkpoint_falls_back_to_the_newest_intact(tmp_path, cap
     assert os.path.isdir(os.path.join(d, "damaged-3")) and c.latest() == 2
     c.save(3, _runner(3.0))  # the resumed run can save that iteration again (keeping 2: 2 and 3)
     c.wait()
-    _corrupt(d, 3)
-    _corrupt(d, 2)
+    runs.damage_checkpoint(d, 3)
+    runs.damage_checkpoint(d, 2)
     with pytest.raises(common.DamagedCheckpointError, match="no intact checkpoint"):
         c.restore(jax.eval_shape(lambda: _runner(0.0)))
     c.close()
@@ -348,7 +330,7 @@ def _tiny(tmp_path, steps: int) -> launch.RunSpec:
     )
 
 
-@_LATE_TENSORSTORE_READS
+@runs.LATE_TENSORSTORE_READS
 def test_a_killed_grid_resumes_its_run_past_a_damaged_checkpoint(tmp_path, capsys):
     # A run killed at 1280 of its 2560 steps, resumed and killed again at 1920 (its checkpoints
     # at 640, 1280, 1920), the newest one damaged.
@@ -358,7 +340,7 @@ def test_a_killed_grid_resumes_its_run_past_a_damaged_checkpoint(tmp_path, capsy
     train.main(train.TrainConfig(resume=spec.run_dir, total_steps=1920, progress=False))
     ck = os.path.join(spec.run_dir, "checkpoints")
     newest = max(int(n) for n in os.listdir(ck) if n.isdigit())
-    _corrupt(ck, newest)
+    runs.damage_checkpoint(ck, newest)
     capsys.readouterr()
     results = str(tmp_path / "results")
     (o,) = launch.run_grid([spec], results)
@@ -471,8 +453,10 @@ def test_task_overrides_reach_the_env_and_survive_config_json(tmp_path):
     s = train.setup(cfg)
     assert s.env.config.episode_length == 100
     assert train.load_config(s.run_dir)[0].task_overrides == ("episode_length=100",)
-    resumed = train.setup(train.TrainConfig(resume=s.run_dir))
-    assert resumed.cfg.task_overrides == ("episode_length=100",) and resumed.env.config.episode_length == 100
+    # What --resume builds (its setup also wants a checkpoint, which this run never wrote):
+    resumed_cfg, resumed_algo = train._resumed_configs(train.TrainConfig(resume=s.run_dir), None)
+    env = train.build(resumed_cfg, resumed_algo)[3]
+    assert resumed_cfg.task_overrides == ("episode_length=100",) and env.config.episode_length == 100
     with pytest.raises(ValueError, match="bad override 'episode_len'"):
         train.setup(dataclasses.replace(cfg, run_name="y", task_overrides=("episode_len=100",)))
     with pytest.raises(ValueError, match="task_overrides: expected field=value"):

@@ -262,10 +262,34 @@ def test_resume_rejects_changed_settings(uninterrupted):
         train.setup(train.TrainConfig(resume="/nonexistent/run"))
 
 
+def test_resume_without_a_checkpoint_is_a_config_error(tmp_path, capsys):
+    # A run killed before its first save: config.json, no checkpoint.
+    run_dir = train.setup(tiny_cfg(tmp_path, "early"), TINY_ALGO).run_dir
+    with pytest.raises(ValueError, match="holds no checkpoint"):
+        train.setup(train.TrainConfig(resume=run_dir, progress=False))
+    with pytest.raises(SystemExit) as e:
+        train.cli(["--resume", run_dir])
+    assert e.value.code == 2 and "error: resume:" in capsys.readouterr().err
+
+
+@runs.LATE_TENSORSTORE_READS
+def test_cli_names_every_damaged_checkpoint_and_exits(uninterrupted, tmp_path, capsys):
+    run_dir = str(tmp_path / "damaged")
+    shutil.copytree(uninterrupted.run_dir, run_dir)
+    ck = os.path.join(run_dir, "checkpoints")
+    kept = sorted(int(n) for n in os.listdir(ck) if n.isdigit())
+    for i in kept:
+        runs.damage_checkpoint(ck, i)
+    with pytest.raises(SystemExit) as e:
+        train.cli(["--resume", run_dir, "--no-progress"])
+    err = capsys.readouterr().err
+    assert e.value.code == 1 and "error: resume: no intact checkpoint" in err
+    assert kept and all(f"checkpoint {i} under" in err for i in kept)
+
+
 def test_resume_under_other_software_warns_and_records_it(uninterrupted, tmp_path, monkeypatch, capsys):
     run_dir = tmp_path / "moved"
-    run_dir.mkdir()
-    shutil.copy(os.path.join(uninterrupted.run_dir, "config.json"), run_dir)
+    shutil.copytree(uninterrupted.run_dir, run_dir)
     started = train.software()
     train.setup(train.TrainConfig(resume=str(run_dir), progress=False))
     assert "warning" not in capsys.readouterr().err  # same software: nothing to say
