@@ -49,14 +49,14 @@ def pytest_sessionfinish(session):
     # A pytest-xdist worker has 5 s after reporting its results to finish, or
     # execnet interrupts it (SIGINT). pytest's own exit then runs five full
     # garbage collections, each calling JAX's collector over every compiled
-    # program the worker kept: on a slow host that took over 5 s, and the
-    # interrupt surfaced as a KeyboardInterrupt "ignored in _xla_gc_callback"
-    # after the last test. Dropping JAX's caches here, before the worker
-    # reports (xdist sends its report after this hook), leaves those five
-    # collections a third of the objects or less. Measured at the end of the
-    # default suite on a fast host (2026-12-24, 7.8 minutes): 5.0 and 3.4 s
-    # for the five in the two workers before, 1.2 and 1.3 s after (the drop
-    # itself 5.5 and 2.3 s, spent before the report, not after it).
+    # program the worker kept, and the interrupt surfaced as a KeyboardInterrupt
+    # "ignored in _xla_gc_callback" after the last test (two runs of 742 and
+    # 718 s, 2026-12-24). Dropping JAX's caches here, before the worker reports
+    # (xdist sends its report after this hook), leaves those five collections
+    # 29% and 44% of the objects. Measured at the end of the default suite on a
+    # fast host (2026-12-24, 7.8 minutes): 5.0 and 3.4 s for the five in the two
+    # workers before, 1.2 and 1.3 s after (the drop itself 5.5 and 2.3 s, spent
+    # before the report, not after it).
     import sys
 
     if "jax" in sys.modules:
