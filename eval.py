@@ -83,7 +83,7 @@ def load(run_dir: str, backend: str = "saved", step: int | None = None):
         raise ValueError(f"step: {step} is not a whole number of iterations ({learner.steps_per_iteration} steps)")
     iteration = None if step is None else step // learner.steps_per_iteration
     try:
-        runner, iteration = ckpt.restore(template, iteration)
+        runner, iteration = ckpt.restore(template, iteration, set_aside=False)  # eval writes nothing in a run
     except FileNotFoundError as e:
         if iteration is None:
             raise

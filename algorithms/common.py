@@ -324,7 +324,7 @@ class Checkpointer:
         """The iterations of the checkpoints kept, oldest first."""
         return sorted(self.manager.all_steps())
 
-    def restore(self, template: Any, iteration: int | None = None) -> tuple[Any, int]:
+    def restore(self, template: Any, iteration: int | None = None, set_aside: bool = True) -> tuple[Any, int]:
         """`(runner, iteration)` from the checkpoint at `iteration`, or by
         default from the newest intact one. `template` is a runner or its
         `jax.eval_shape`.
@@ -334,7 +334,10 @@ class Checkpointer:
         iteration and error, moved aside to `damaged-<iteration>` (so the
         resumed run can save that iteration again), and the next older one is
         tried; when none is intact, `DamagedCheckpointError` names them all. A
-        checkpoint of another runner structure is an error, not damage."""
+        checkpoint of another runner structure is an error, not damage. With
+        `set_aside=False` (a reader such as eval.py, which writes nothing in a
+        run's directory) damaged checkpoints are reported and left where they
+        are."""
         import sys
 
         kept = self.iterations()
@@ -355,9 +358,9 @@ class Checkpointer:
             except Exception as e:  # orbax/tensorstore raise many types for unreadable files
                 reason = f"{type(e).__name__}: {str(e).splitlines()[0][:300] if str(e) else ''}"
                 damaged.append(f"{step} ({reason})")
-                aside = self._set_aside(step)
+                moved = f"moved to {self._set_aside(step)}" if set_aside else "left in place"
                 print(
-                    f"checkpoint {step} under {self.directory} is damaged ({reason}); moved to {aside}, "
+                    f"checkpoint {step} under {self.directory} is damaged ({reason}); {moved}, "
                     "trying the next older one",
                     file=sys.stderr,
                 )

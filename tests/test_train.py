@@ -287,6 +287,20 @@ def test_cli_names_every_damaged_checkpoint_and_exits(uninterrupted, tmp_path, c
     assert kept and all(f"checkpoint {i} under" in err for i in kept)
 
 
+@runs.LATE_TENSORSTORE_READS
+def test_eval_reads_past_a_damaged_checkpoint_and_leaves_it_in_place(uninterrupted, tmp_path, capsys):
+    # An evaluation writes nothing in a run's directory: the damaged checkpoint stays for the trainer to handle.
+    run_dir = str(tmp_path / "evaluated")
+    shutil.copytree(uninterrupted.run_dir, run_dir)
+    ck = os.path.join(run_dir, "checkpoints")
+    older, newest = sorted(int(n) for n in os.listdir(ck) if n.isdigit())[-2:]
+    runs.damage_checkpoint(ck, newest)
+    before = sorted(os.listdir(ck))
+    iteration = eval_script.load(run_dir)[-1]
+    assert iteration == older and sorted(os.listdir(ck)) == before
+    assert f"checkpoint {newest} under {ck} is damaged" in capsys.readouterr().err
+
+
 def test_resume_under_other_software_warns_and_records_it(uninterrupted, tmp_path, monkeypatch, capsys):
     run_dir = tmp_path / "moved"
     shutil.copytree(uninterrupted.run_dir, run_dir)
