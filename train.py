@@ -470,7 +470,7 @@ def setup(cfg: TrainConfig, algo_cfg: Any = None) -> Setup:
     if cfg.resume is not None:
         run_dir = cfg.resume
         if not has_checkpoint(run_dir):
-            aside = sorted(glob.glob(os.path.join(run_dir, "checkpoints", "damaged-*")))
+            aside = sorted(glob.glob(os.path.join(run_dir, "checkpoints", f"{common.DAMAGED_PREFIX}*")))
             why = f"its damaged ones were set aside: {', '.join(aside)}" if aside else "killed before its first save"
             raise ValueError(f"resume: {run_dir} holds no checkpoint to resume from ({why}); train it again")
     else:

@@ -289,6 +289,9 @@ class DamagedCheckpointError(FileNotFoundError):
     """No checkpoint of a directory can be read."""
 
 
+DAMAGED_PREFIX = "damaged-"  # a damaged checkpoint `<i>` is set aside as `damaged-<i>` (`-<n>` if taken)
+
+
 class Checkpointer:
     """Orbax checkpoints of a runner pytree (params, optimiser states,
     replay buffers, env states, keys) and the host loop's iteration counter,
@@ -368,11 +371,11 @@ class Checkpointer:
 
     def _set_aside(self, step: int) -> str:
         src = os.path.join(self.directory, str(step))
-        dst = os.path.join(self.directory, f"damaged-{step}")
+        dst = os.path.join(self.directory, f"{DAMAGED_PREFIX}{step}")
         n = 1
         while os.path.exists(dst):
             n += 1
-            dst = os.path.join(self.directory, f"damaged-{step}-{n}")
+            dst = os.path.join(self.directory, f"{DAMAGED_PREFIX}{step}-{n}")
         if os.path.isdir(src):
             os.rename(src, dst)
         self.manager.reload()
