@@ -208,6 +208,7 @@ def write_video(cfg: EvalConfig, learner, env, params, label: str) -> None:
 
 
 def cli(argv: list[str]) -> None:
+    common.drop_late_checkpoint_reads()
     cfg = tyro.cli(EvalConfig, args=argv, description=__doc__.split("\n\n")[0])
     try:
         loaded = prepare(cfg)

@@ -564,6 +564,7 @@ def run(s: Setup) -> TrainResult:
 
 
 def cli(argv: list[str]) -> None:
+    common.drop_late_checkpoint_reads()
     try:
         s = setup(*parse(argv))
     except ValueError as e:

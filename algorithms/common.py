@@ -9,14 +9,21 @@ learner of `algorithms/base.py`:
 - `bootstrap_ci`: percentile bootstrap interval of a mean;
 - `env_batch_axes` / `shard_runner`: where a runner's env batch axis is, and
   its placement over a 1-D device mesh;
-- `Checkpointer`: orbax checkpoints of a whole runner plus the loop counter.
+- `Checkpointer`: orbax checkpoints of a whole runner plus the loop counter,
+  and `drop_late_checkpoint_reads`, the applications' switch that keeps what a
+  failed read leaves running off stderr.
 """
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import functools
+import logging
 import os
+import re
+import sys
+import traceback
 from collections.abc import Callable, Sequence
 from typing import Any
 
@@ -291,6 +298,73 @@ class DamagedCheckpointError(FileNotFoundError):
 
 DAMAGED_PREFIX = "damaged-"  # a damaged checkpoint `<i>` is set aside as `damaged-<i>` (`-<n>` if taken)
 
+# Orbax reads a checkpoint in an event loop of its own and closes it when the
+# first read fails, while tensorstore's other reads of that checkpoint are still
+# on its threads. Each then reports into the closed loop: a RuntimeError "Event
+# loop is closed" raised where tensorstore's thread calls asyncio's
+# `call_soon_threadsafe`, which can only go to `sys.unraisablehook` (a traceback
+# on stderr), or, when the loop's futures are collected, asyncio's "Task (or
+# Future) exception was never retrieved" log of a read of the damaged files.
+# Nothing waits for those reads, and `Checkpointer.restore` reports the damage
+# itself; after one damaged checkpoint of an IQL run on navigation-2 they were
+# 56 tracebacks around the line that names it.
+_NEVER_RETRIEVED = re.compile(r"(Task|Future) exception was never retrieved")
+
+
+class _LateReads(logging.Filter):
+    """Which reports are late reads of a failed checkpoint read (see above)."""
+
+    def __init__(self):
+        super().__init__()
+        self.paths: list[str] = []  # checkpoints being read or whose read failed, each ending in a separator
+
+    def is_late_read(self, unraisable: Any) -> bool:
+        exc, tb = unraisable.exc_value, unraisable.exc_traceback
+        closed = isinstance(exc, RuntimeError) and str(exc) == "Event loop is closed" and unraisable.object is None
+        if not (self.paths and closed):
+            return False
+        # Raised in call_soon_threadsafe called from no Python frame: by an extension's thread.
+        frames = traceback.extract_tb(tb) if tb is not None else []
+        return bool(frames) and frames[0].name == "call_soon_threadsafe" and "asyncio" in frames[0].filename
+
+    def filter(self, record: logging.LogRecord) -> bool:  # logging's: False drops the record
+        exc = record.exc_info[1] if record.exc_info else None
+        late = exc is not None and _NEVER_RETRIEVED.match(record.getMessage())
+        return not (late and any(p in str(exc) for p in self.paths))
+
+    @contextlib.contextmanager
+    def reading(self, checkpoint_dir: str):
+        """Around a read of `checkpoint_dir`: while it runs (the first late read
+        can come before the failure is raised) and, when it fails, for as long
+        as the process runs, its late reads are recognised."""
+        path = os.path.join(checkpoint_dir, "")
+        self.paths.append(path)
+        yield
+        self.paths.remove(path)  # reached only when the read succeeded
+
+
+_LATE_READS = _LateReads()
+
+
+def drop_late_checkpoint_reads() -> None:
+    """Drops the reports of a failed checkpoint read's late reads (see above)
+    from this process's stderr, and passes every other report on to the
+    `sys.unraisablehook` it wraps. A process-wide setting, so it is the
+    applications' to make: train.py, eval.py and the experiments' runs call it
+    at their start; a script that restores checkpoints itself may too. Calling
+    it again changes nothing, unless the hook was replaced since."""
+    logging.getLogger("asyncio").addFilter(_LATE_READS)  # a logger keeps one of each filter
+    if getattr(sys.unraisablehook, "drops_late_reads", False):
+        return
+    previous = sys.unraisablehook
+
+    def hook(unraisable: Any) -> None:
+        if not _LATE_READS.is_late_read(unraisable):
+            previous(unraisable)
+
+    hook.drops_late_reads = True
+    sys.unraisablehook = hook
+
 
 class Checkpointer:
     """Orbax checkpoints of a runner pytree (params, optimiser states,
@@ -341,8 +415,6 @@ class Checkpointer:
         `set_aside=False` (a reader such as eval.py, which writes nothing in a
         run's directory) damaged checkpoints are reported and left where they
         are."""
-        import sys
-
         kept = self.iterations()
         if iteration is not None:
             if iteration not in kept:
@@ -390,14 +462,16 @@ class Checkpointer:
             for x in leaves
         ]
         stored = {_leaf_name(i): a for i, a in enumerate(abstract) if np.prod(a.shape) > 0}
-        saved = set(self.manager.item_metadata(iteration)["leaves"])
+        with _LATE_READS.reading(os.path.join(self.directory, str(iteration))):
+            saved = set(self.manager.item_metadata(iteration)["leaves"])
         if saved != set(stored):
             raise CheckpointMismatchError(
                 f"checkpoint {iteration} under {self.directory} holds {len(saved)} arrays, this runner "
                 f"{len(stored)}: it was written by another algorithm or config"
             )
         abstract_item = {"leaves": stored, "iteration": jax.ShapeDtypeStruct((), np.int64)}
-        item = self.manager.restore(iteration, args=ocp.args.StandardRestore(abstract_item))
+        with _LATE_READS.reading(os.path.join(self.directory, str(iteration))):
+            item = self.manager.restore(iteration, args=ocp.args.StandardRestore(abstract_item))
         restored = []
         for i, (x, a) in enumerate(zip(leaves, abstract)):
             y = item["leaves"].get(_leaf_name(i), np.zeros(a.shape, a.dtype))

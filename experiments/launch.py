@@ -197,6 +197,7 @@ def _setup(spec: RunSpec) -> train.Setup:
 def execute(spec: RunSpec) -> Outcome:
     """Trains (or resumes) one run and collects its rows; never raises."""
     t0 = time.perf_counter()
+    common.drop_late_checkpoint_reads()  # in the process that runs it: a Ray worker's or ours
 
     def outcome(status, rows=(), update_rows=(), error=""):
         return Outcome(spec, status, list(rows), list(update_rows), error, time.perf_counter() - t0)

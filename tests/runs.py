@@ -16,14 +16,11 @@ import train
 from algorithms import common
 
 # A damaged checkpoint's first failed read ends orbax's event loop while
-# tensorstore's other reads are still on their threads; each one finishing
-# after that reports "Event loop is closed" as an exception with nowhere to go.
-# The fall-back to an older checkpoint (or the error naming them all) is the
-# behaviour under test and is not touched by it; the tests that damage
-# checkpoints on purpose let it pass.
-LATE_TENSORSTORE_READS = pytest.mark.filterwarnings(
-    r"ignore:Exception ignored in. None[\s\S]*Event loop is closed:pytest.PytestUnraisableExceptionWarning"
-)
+# tensorstore's other reads are still on their threads; what those report into
+# the closed loop is dropped once `common.drop_late_checkpoint_reads` was called
+# (train.py, eval.py and the experiments' runs do). The tests that damage
+# checkpoints on purpose fail on any exception left with nowhere to go.
+NO_LATE_READS = pytest.mark.filterwarnings("error::pytest.PytestUnraisableExceptionWarning")
 
 
 def damage_checkpoint(directory: str, step: int) -> None:

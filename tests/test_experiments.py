@@ -295,10 +295,11 @@ def _runner(v: float):
     return {"w": jnp.full((64,), v), "key": jax.random.key(int(v))}
 
 
-@runs.LATE_TENSORSTORE_READS
+@runs.NO_LATE_READS
 def test_damaged_latest_checkpoint_falls_back_to_the_newest_intact(tmp_path, capsys):
     import jax
 
+    common.drop_late_checkpoint_reads()  # as train.py does: this test restores checkpoints itself
     d = str(tmp_path / "ck")
     c = common.Checkpointer(d, max_to_keep=3)
     for i in (1, 2, 3):
@@ -320,6 +321,37 @@ def test_damaged_latest_checkpoint_falls_back_to_the_newest_intact(tmp_path, cap
     c.close()
 
 
+@runs.NO_LATE_READS
+def test_a_damaged_checkpoint_leaves_no_late_read_behind(tmp_path, caplog):
+    # Each read of a damaged 40-array checkpoint leaves tensorstore's other reads running after
+    # orbax has closed its loop: unfiltered, 11 of 12 tries in a row printed 17-38 "Event loop
+    # is closed" tracebacks, some also asyncio's "exception was never retrieved" logs. Three here.
+    import gc
+    import time
+
+    import jax
+    import jax.numpy as jnp
+
+    def runner(v: float):
+        return {f"w{i}": jnp.full((256,), v + i) for i in range(40)}
+
+    common.drop_late_checkpoint_reads()
+    for t in range(3):
+        d = str(tmp_path / f"ck{t}")
+        c = common.Checkpointer(d, max_to_keep=3)
+        c.save(1, runner(1.0))
+        c.save(2, runner(2.0))
+        c.close()
+        runs.damage_checkpoint(d, 2)
+        c = common.Checkpointer(d, create=False)
+        restored, it = c.restore(jax.eval_shape(lambda: runner(0.0)))
+        assert it == 1 and float(restored["w39"][0]) == 40.0
+        c.close()
+    time.sleep(0.2)  # the reads finish, and their futures are collected, within the test
+    gc.collect()
+    assert not [r.getMessage() for r in caplog.records if "never retrieved" in r.getMessage()]
+
+
 def _tiny(tmp_path, steps: int) -> launch.RunSpec:
     return dataclasses.replace(
         _spec(Variant("iql", "iql"), steps=steps, runs_dir=str(tmp_path / "runs")),
@@ -330,7 +362,7 @@ def _tiny(tmp_path, steps: int) -> launch.RunSpec:
     )
 
 
-@runs.LATE_TENSORSTORE_READS
+@runs.NO_LATE_READS
 def test_a_killed_grid_resumes_its_run_past_a_damaged_checkpoint(tmp_path, capsys):
     # A run killed at 1280 of its 2560 steps, resumed and killed again at 1920 (its checkpoints
     # at 640, 1280, 1920), the newest one damaged.

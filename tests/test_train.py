@@ -272,7 +272,7 @@ def test_resume_without_a_checkpoint_is_a_config_error(tmp_path, capsys):
     assert e.value.code == 2 and "error: resume:" in capsys.readouterr().err
 
 
-@runs.LATE_TENSORSTORE_READS
+@runs.NO_LATE_READS
 def test_cli_names_every_damaged_checkpoint_and_exits(uninterrupted, tmp_path, capsys):
     run_dir = str(tmp_path / "damaged")
     shutil.copytree(uninterrupted.run_dir, run_dir)
@@ -287,7 +287,7 @@ def test_cli_names_every_damaged_checkpoint_and_exits(uninterrupted, tmp_path, c
     assert kept and all(f"checkpoint {i} under" in err for i in kept)
 
 
-@runs.LATE_TENSORSTORE_READS
+@runs.NO_LATE_READS
 def test_eval_reads_past_a_damaged_checkpoint_and_leaves_it_in_place(uninterrupted, tmp_path, capsys):
     # An evaluation writes nothing in a run's directory: the damaged checkpoint stays for the trainer to handle.
     run_dir = str(tmp_path / "evaluated")
@@ -296,6 +296,7 @@ def test_eval_reads_past_a_damaged_checkpoint_and_leaves_it_in_place(uninterrupt
     older, newest = sorted(int(n) for n in os.listdir(ck) if n.isdigit())[-2:]
     runs.damage_checkpoint(ck, newest)
     before = sorted(os.listdir(ck))
+    common.drop_late_checkpoint_reads()  # as eval.py's cli does: the test calls its load
     iteration = eval_script.load(run_dir)[-1]
     assert iteration == older and sorted(os.listdir(ck)) == before
     assert f"checkpoint {newest} under {ck} is damaged" in capsys.readouterr().err
