@@ -462,7 +462,8 @@ class Checkpointer:
             for x in leaves
         ]
         stored = {_leaf_name(i): a for i, a in enumerate(abstract) if np.prod(a.shape) > 0}
-        with _LATE_READS.reading(os.path.join(self.directory, str(iteration))):
+        where = os.path.join(self.directory, str(iteration))
+        with _LATE_READS.reading(where):
             saved = set(self.manager.item_metadata(iteration)["leaves"])
         if saved != set(stored):
             raise CheckpointMismatchError(
@@ -470,7 +471,7 @@ class Checkpointer:
                 f"{len(stored)}: it was written by another algorithm or config"
             )
         abstract_item = {"leaves": stored, "iteration": jax.ShapeDtypeStruct((), np.int64)}
-        with _LATE_READS.reading(os.path.join(self.directory, str(iteration))):
+        with _LATE_READS.reading(where):
             item = self.manager.restore(iteration, args=ocp.args.StandardRestore(abstract_item))
         restored = []
         for i, (x, a) in enumerate(zip(leaves, abstract)):
