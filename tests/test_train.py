@@ -390,19 +390,7 @@ def test_no_roles_csv_without_a_roles_method(uninterrupted):
 def test_roles_csv_is_truncated_on_resume(rps_whole, tmp_path, monkeypatch):
     # Killed while saving the second checkpoint, after chunk 2's rows were written:
     # the resumed run drops them and writes them again, once.
-    real_save = common.Checkpointer.save
-    saves = []
-
-    def save_then_die(self, iteration, runner):
-        if saves:
-            raise KeyboardInterrupt("killed")
-        saves.append(iteration)
-        real_save(self, iteration, runner)
-
-    monkeypatch.setattr(common.Checkpointer, "save", save_then_die)
-    with pytest.raises(KeyboardInterrupt):
-        train.main(_rps_cfg(tmp_path, "killed"), TINY_RPS)
-    monkeypatch.setattr(common.Checkpointer, "save", real_save)
+    runs.kill_at_second_save(monkeypatch, _rps_cfg(tmp_path, "killed"), TINY_RPS)
     run_dir = str(tmp_path / "killed")
     assert len(_read_csv(os.path.join(run_dir, "roles.csv"))) == 4  # both chunks logged before the kill
     train.main(train.TrainConfig(resume=run_dir, progress=False))
