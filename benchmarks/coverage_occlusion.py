@@ -138,7 +138,7 @@ def measure(task: str, batch: int, a: Args) -> None:
         "step, no occlusion": _no_occlusion(mt.make(task, backend="native")),
     }
     states = tp._initial_states(task, batch, 0)
-    runs = {k: (_physics_only if k == "physics" else tp._scan_steps)(e, batch, a.steps) for k, e in envs.items()}
+    runs = {k: (_physics_only if k == "physics" else tp.scan_steps)(e, batch, a.steps) for k, e in envs.items()}
     raw = tp._raw_limit(envs["step"], states, a.steps, 0)
     host = _host_only(envs["physics"], states, a.steps)
     final = {k: jax.block_until_ready(f(states, jax.random.key(1))) for k, f in runs.items()}

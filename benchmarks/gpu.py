@@ -47,6 +47,9 @@ import tyro  # noqa: E402
 import mamujoco_tasks as mt  # noqa: E402
 from mamujoco_tasks import registry  # noqa: E402
 
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))  # throughput.py beside it
+import throughput  # noqa: E402
+
 
 @dataclasses.dataclass(frozen=True)
 class Args:
@@ -111,25 +114,12 @@ class Row:
     note: str = ""
 
 
-def _scan_steps(env, batch: int, steps: int):
-    step = jax.vmap(env.step)
-
-    def run(states, key):
-        def body(s, k):
-            actions = jax.random.randint(k, (batch, env.num_agents), 0, env.action_size)
-            return step(s, actions), None
-
-        return jax.lax.scan(body, states, jax.random.split(key, steps))[0]
-
-    return jax.jit(run)
-
-
 def measure_env(task: str, batch: int, a: Args) -> Row:
     env = mt.make(task, backend="mjx", check_actions=False)
     row = Row("env", registry.resolve(task), batch, env.num_agents)
     native = mt.make(task, backend="native", check_actions=False)
     states = jax.jit(jax.vmap(native.reset))(jax.random.split(jax.random.key(a.seed), batch))
-    run = _scan_steps(env, batch, a.steps)
+    run = throughput.scan_steps(env, batch, a.steps)
     t0 = time.perf_counter()
     compiled = run.lower(states, jax.random.key(1)).compile()
     states = jax.block_until_ready(compiled(states, jax.random.key(2)))

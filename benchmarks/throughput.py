@@ -170,7 +170,7 @@ def _initial_states(name: str, batch: int, seed: int):
     return jax.jit(jax.vmap(env.reset))(jax.random.split(jax.random.key(seed), batch))
 
 
-def _scan_steps(env, batch: int, steps: int):
+def scan_steps(env, batch: int, steps: int):
     step = jax.vmap(env.step)
 
     def run(states, key):
@@ -215,7 +215,7 @@ def measure_task(family: str, name: str, note: str, backend: str, batch: int, a:
     env = mt.make(name, backend=backend, check_actions=a.check_actions)
     row = Row(family, registry.resolve(name), env.num_agents, backend, batch, note=note)
     states = _initial_states(name, batch, a.seed)
-    run = _scan_steps(env, batch, a.steps)
+    run = scan_steps(env, batch, a.steps)
     t0 = time.perf_counter()
     compiled = run.lower(states, jax.random.key(1)).compile()
     row.compile_s = time.perf_counter() - t0
