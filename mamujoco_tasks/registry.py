@@ -15,6 +15,7 @@ from __future__ import annotations
 import dataclasses
 import difflib
 import functools
+import re
 
 import jax
 
@@ -96,9 +97,36 @@ def resolve(name: str) -> str:
         return name
     if name in ALIASES:
         return ALIASES[name]
+    raise ValueError(f"unknown task name {name!r}; {_hint(name)} (see registered_tasks())")
+
+
+def _shape(base: str) -> str:
+    """A name's form, its numbers as `#`: "coverage-2x5" -> "coverage-#x#"."""
+    return re.sub(r"\d+", "#", base)
+
+
+def _span(values: set[int]) -> str:
+    lo, hi = min(values), max(values)
+    return f"{lo}..{hi}" if len(values) == hi - lo + 1 else ",".join(map(str, sorted(values)))
+
+
+def _hint(name: str) -> str:
+    """What was meant, for a name that is not registered: the versions of a
+    known task, the numbers a known form of name takes, or close spellings."""
+    base, sep, version = name.rpartition("-v")
+    if not (sep and version.isdigit()):
+        base = name
+    if base in ALIASES:
+        versions = sorted(int(tid.rpartition("-v")[2]) for tid in TASKS if tid.rpartition("-v")[0] == base)
+        return f"{base!r} has versions {', '.join(f'v{v}' for v in versions)}"
+    shape = _shape(base)
+    numbers = [tuple(map(int, re.findall(r"\d+", b))) for b in ALIASES if _shape(b) == shape]
+    if numbers:
+        head, *tails = shape.split("#")
+        spans = (_span({n[i] for n in numbers}) for i in range(len(tails)))
+        return "the registered names of that form are " + head + "".join(f"{{{s}}}{t}" for s, t in zip(spans, tails))
     close = difflib.get_close_matches(name, list(TASKS) + list(ALIASES), n=3)
-    hint = f"; did you mean {close}?" if close else ""
-    raise ValueError(f"unknown task name {name!r}{hint} (see registered_tasks())")
+    return f"did you mean {close}?" if close else "no registered name is close"
 
 
 def default_backend() -> str:

@@ -19,13 +19,23 @@ def jit_step(nav):
     return jax.jit(nav[0].step)
 
 
-def test_unknown_task_name_suggests_close_ones():
-    with pytest.raises(ValueError, match=r"unknown task name 'navigaton-3'.*navigation-3"):
+def test_unknown_task_name_says_what_is_registered():
+    # a misspelling: the close names; a known form with numbers out of range:
+    # the range; a known task at a version it does not have: its versions
+    with pytest.raises(ValueError, match=r"unknown task name 'navigaton-3'; did you mean \['navigation-3'"):
         mt.make("navigaton-3")
-    with pytest.raises(ValueError, match="unknown task name 'navigation-99'"):
+    with pytest.raises(ValueError, match=r"unknown task name 'navigation-99'; .* are navigation-\{2\.\.15\}"):
         mt.make("navigation-99")
-    with pytest.raises(ValueError, match="unknown task name 'navigation-3-v7'"):
+    with pytest.raises(ValueError, match=r"'navigation-0-v1'; .* are navigation-\{2\.\.15\}"):
+        mt.make("navigation-0-v1")
+    with pytest.raises(ValueError, match=r"'coverage-9x9'; .* are coverage-\{2\.\.5\}x\{1\.\.10\}"):
+        mt.make("coverage-9x9")
+    with pytest.raises(ValueError, match=r"'foraging-small-7'; .* are foraging-small-\{2\.\.4\}"):
+        mt.make("foraging-small-7")
+    with pytest.raises(ValueError, match="unknown task name 'navigation-3-v7'; 'navigation-3' has versions v0, v1"):
         mt.make("navigation-3-v7")
+    with pytest.raises(ValueError, match="unknown task name 'qwerty'; no registered name is close"):
+        mt.make("qwerty")
 
 
 def test_bad_overrides_are_named():
