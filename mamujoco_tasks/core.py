@@ -94,6 +94,9 @@ class MultiAgentEnv:
     continuous_action_dim: int = 0  # > 0 where a continuous variant exists
 
     def __init__(self, config: BaseConfig, backend: str = "native"):
+        length = config.episode_length
+        if isinstance(length, bool) or not isinstance(length, (int, np.integer)) or length < 1:
+            raise ValueError(f"episode_length must be an int >= 1 (agent steps), got {length!r}")
         self.config = config
         self.n_substeps = n_substeps(config)
         spec = self._build_spec()

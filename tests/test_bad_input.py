@@ -43,6 +43,9 @@ def test_bad_overrides_are_named():
         mt.make("navigation-2", episode_lenght=5)
     with pytest.raises(ValueError, match="num_robots must be in 2..15, got 1"):
         mt.make("navigation-2", num_robots=1)
+    for length in (0, -5, 2.5):
+        with pytest.raises(ValueError, match=f"episode_length must be an int >= 1 \\(agent steps\\), got {length}"):
+            mt.make("navigation-2", episode_length=length)
     with pytest.raises(ValueError, match="ctrl_dt"):
         mt.make("navigation-2", ctrl_dt=0.015)  # not a whole number of physics steps
     with pytest.raises(ValueError, match=r"backend must be one of \['mjx', 'native'\], got 'gpu'"):
