@@ -159,6 +159,10 @@ class Foraging(core.MultiAgentEnv):
             raise ValueError(f"max_food_level must be >= 1 (or None), got {cfg.max_food_level}")
         if cfg.reach <= 0:
             raise ValueError(f"reach must be > 0, got {cfg.reach}")
+        if not cfg.sigma > 0:
+            raise ValueError(f"sigma must be > 0 (m), got {cfg.sigma}")
+        if not cfg.spawn_clearance >= 0:
+            raise ValueError(f"spawn_clearance must be >= 0 (m), got {cfg.spawn_clearance}")
         if not 0 <= cfg.wall_margin < cfg.scene.half_width:
             raise ValueError(f"wall_margin must be in [0, scene.half_width), got {cfg.wall_margin}")
         teams.check_team(cfg.team, cfg.num_robots)

@@ -124,6 +124,9 @@ class Navigation(core.MultiAgentEnv):
             raise ValueError(f"num_robots must be in 2..15, got {cfg.num_robots}")
         if cfg.reward not in REWARD_SCHEMES:
             raise ValueError(f"reward must be one of {REWARD_SCHEMES}, got {cfg.reward!r}")
+        for field in ("landmark_extent", "occupied_radius", "sigma"):
+            if not getattr(cfg, field) > 0:
+                raise ValueError(f"{field} must be > 0 (m), got {getattr(cfg, field)}")
         teams.check_team(cfg.team, cfg.num_robots)
         e, s, n_land = cfg.landmark_extent, cfg.landmark_spacing, self._num_landmarks
         # The discs kept clear around placed landmarks then cover at most half

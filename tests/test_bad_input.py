@@ -46,6 +46,15 @@ def test_bad_overrides_are_named():
     for length in (0, -5, 2.5):
         with pytest.raises(ValueError, match=f"episode_length must be an int >= 1 \\(agent steps\\), got {length}"):
             mt.make("navigation-2", episode_length=length)
+    for task, field, value, want in [
+        ("navigation-2", "sigma", 0.0, "> 0"),
+        ("navigation-2", "occupied_radius", -0.1, "> 0"),
+        ("navigation-2", "landmark_extent", -1.0, "> 0"),
+        ("foraging-2", "sigma", -1.0, "> 0"),
+        ("foraging-2", "spawn_clearance", -0.1, ">= 0"),
+    ]:
+        with pytest.raises(ValueError, match=f"^{field} must be {want} \\(m\\), got {value}"):
+            mt.make(task, **{field: value})
     with pytest.raises(ValueError, match="ctrl_dt"):
         mt.make("navigation-2", ctrl_dt=0.015)  # not a whole number of physics steps
     with pytest.raises(ValueError, match=r"backend must be one of \['mjx', 'native'\], got 'gpu'"):
