@@ -145,8 +145,9 @@ def _validate(config: Config, env) -> None:
         )
     if any(h < 1 for h in config.hidden):
         raise ValueError(f"iql config: hidden widths must be >= 1, got {config.hidden}")
-    if not config.lr > 0:
-        raise ValueError(f"iql config: lr must be > 0, got {config.lr}")
+    for name in ("lr", "max_grad_norm"):
+        if not getattr(config, name) > 0:
+            raise ValueError(f"iql config: {name} must be > 0, got {getattr(config, name)}")
     if not 0 <= config.gamma <= 1:
         raise ValueError(f"iql config: gamma must be in [0, 1], got {config.gamma}")
     if not 0 < config.tau <= 1:

@@ -1,10 +1,13 @@
 """Bad input gets a clear error at the API edge, naming what was wrong:
 task names, overrides, backends, keys and actions, eagerly and under jit."""
 
+import dataclasses
+
 import jax
 import jax.numpy as jnp
 import pytest
 
+import algorithms
 import mamujoco_tasks as mt
 
 
@@ -126,3 +129,18 @@ def test_float_actions_on_a_discrete_only_task(task):
         env.step(state, jnp.zeros((env.num_agents, 2), jnp.float32))
     with pytest.raises(ValueError, match=rf"actions must be integers in \[0, {env.action_size}\)"):
         env.step(state, jnp.full(env.num_agents, env.action_size, jnp.int32))
+
+
+@pytest.mark.parametrize("norm", [0.0, -1.0])
+def test_every_learner_refuses_a_gradient_clip_that_is_not_positive(nav, norm):
+    # optax's clip at 0 zeroes every step and at -1 flips its sign: each
+    # learner with the field names it instead
+    envs = {"hitmac": mt.make("coverage-2x2", backend="native")}  # needs the sub-task API
+    checked = []
+    for name in sorted(algorithms.ALGORITHMS):
+        module = algorithms.get(name)
+        if "max_grad_norm" in {f.name for f in dataclasses.fields(module.Config)}:
+            with pytest.raises(ValueError, match="max_grad_norm"):
+                module.make_learner(module.Config(max_grad_norm=norm), envs.get(name, nav[0]))
+            checked.append(name)
+    assert len(checked) >= 8, checked
