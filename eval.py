@@ -19,6 +19,7 @@ headless; MP4 or GIF by the file name).
 from __future__ import annotations
 
 import dataclasses
+import os
 import sys
 from typing import Any, Literal, NamedTuple
 
@@ -100,14 +101,19 @@ def prepare(cfg: EvalConfig):
     here is a ValueError (or FileNotFoundError for a run without checkpoints)."""
     if cfg.episodes < 1:
         raise ValueError(f"episodes must be >= 1, got {cfg.episodes}")
-    if cfg.video is not None and not cfg.video.lower().endswith((".mp4", ".gif")):
-        raise ValueError(f"video: expected a .mp4 or .gif file name, got {cfg.video!r}")
+    if cfg.video is not None:
+        if not cfg.video.lower().endswith((".mp4", ".gif")):
+            raise ValueError(f"video: expected a .mp4 or .gif file name, got {cfg.video!r}")
+        if not os.path.isdir(os.path.dirname(cfg.video) or "."):
+            raise ValueError(f"video: the directory of {cfg.video!r} does not exist")
     if (cfg.checkpoint is None) == (cfg.algo is None):
         raise ValueError("give either --checkpoint (a trained run) or --algo random|scripted with --task")
     if cfg.checkpoint is not None:
         if cfg.task is not None or cfg.task_overrides:
             raise ValueError("task/task_overrides: a trained run is evaluated on its own task; drop --task")
-        return load(cfg.checkpoint, cfg.backend, cfg.step)
+        loaded = load(cfg.checkpoint, cfg.backend, cfg.step)
+        render_check(cfg, loaded[3])
+        return loaded
     if cfg.task is None:
         raise ValueError(f"task: --algo {cfg.algo} needs --task (e.g. navigation-2)")
     if cfg.step is not None:
@@ -115,7 +121,17 @@ def prepare(cfg: EvalConfig):
     task = registry.resolve(cfg.task)
     backend = "auto" if cfg.backend == "saved" else cfg.backend
     env = registry.make(task, backend=backend, **dict(train.parse_task_overrides(cfg.task_overrides)))
+    render_check(cfg, env)
     return Reference(cfg.algo, task, reference.make_policy(cfg.algo, env), env)
+
+
+def render_check(cfg: EvalConfig, env) -> None:
+    """With --video, the frame size and the camera, checked before any
+    episode runs rather than after them."""
+    if cfg.video is not None:
+        render = _render()
+        render.check_size(cfg.width, cfg.height)
+        render.check_camera(getattr(env, "unwrapped", env).mj_model, cfg.camera)
 
 
 def main(cfg: EvalConfig) -> dict[str, np.ndarray]:
@@ -196,11 +212,16 @@ def normalised_scores(env, keys, episodes: int, returns: np.ndarray) -> dict[str
     return {"random": rnd, "scripted": scr, "normalised_score": np.asarray(common.normalise(returns, rnd, scr))}
 
 
-def write_video(cfg: EvalConfig, learner, env, params, label: str) -> None:
+def _render():
     try:
         from mamujoco_tasks import render
     except ImportError as e:
         raise RuntimeError(f"--video needs mamujoco_tasks/render.py, which failed to import: {e}") from e
+    return render
+
+
+def write_video(cfg: EvalConfig, learner, env, params, label: str) -> None:
+    render = _render()
     states = jax.jit(lambda p, k: common.greedy_trajectory(learner, p, env, k))(params, jax.random.key(cfg.seed))
     frames = render.render(env, states, camera=cfg.camera, width=cfg.width, height=cfg.height)
     path = render.write_video(cfg.video, frames, fps=render.fps(env))

@@ -227,9 +227,7 @@ class Renderer:
     manager, or call `close()`."""
 
     def __init__(self, env, width: int = 320, height: int = 240):
-        for name, v in (("width", width), ("height", height)):
-            if not isinstance(v, (int, np.integer)) or v < 1:
-                raise ValueError(f"{name}: expected a positive int, got {v!r}")
+        check_size(width, height)
         self.env = getattr(env, "unwrapped", env)
         m = copy.deepcopy(self.env.mj_model)
         m.vis.global_.offwidth = max(m.vis.global_.offwidth, width)
@@ -356,10 +354,8 @@ class Renderer:
         return self.data.xpos[self._agent_bodies, :2]
 
     def _camera(self, camera: str):
+        check_camera(self.model, camera)
         if camera not in CAMERAS:
-            if mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_CAMERA, camera) < 0:
-                names = [self.model.camera(i).name for i in range(self.model.ncam)]
-                raise ValueError(f"camera: expected one of {list(CAMERAS)} or a model camera {names}, got {camera!r}")
             return camera
         if camera == "top":
             return "top"
@@ -378,6 +374,20 @@ class Renderer:
         cam.elevation = -45.0
         cam.azimuth = 90.0
         return cam
+
+
+def check_size(width: int, height: int) -> None:
+    """Raises ValueError unless both are positive ints (pixels)."""
+    for name, v in (("width", width), ("height", height)):
+        if not isinstance(v, (int, np.integer)) or v < 1:
+            raise ValueError(f"{name}: expected a positive int, got {v!r}")
+
+
+def check_camera(model: mujoco.MjModel, camera: str) -> None:
+    """Raises ValueError unless `camera` is one of `CAMERAS` or a camera of `model`."""
+    if camera not in CAMERAS and mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_CAMERA, camera) < 0:
+        names = [model.camera(i).name for i in range(model.ncam)]
+        raise ValueError(f"camera: expected one of {list(CAMERAS)} or a model camera {names}, got {camera!r}")
 
 
 def _add_geom(scn: mujoco.MjvScene, o: Any) -> None:

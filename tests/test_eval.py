@@ -47,6 +47,10 @@ def test_random_without_checkpoint(capsys):
         (dict(step=100), "no checkpoints"),
         (dict(task="navigaton-2"), "unknown task name"),
         (dict(task_overrides=("no_such_field=1",)), "bad override"),
+        # the video's settings, before any episode runs
+        (dict(video="/no/such/dir/ep.mp4"), "video: the directory of '/no/such/dir/ep.mp4' does not exist"),
+        (dict(video="ep.mp4", width=0), "width: expected a positive int, got 0"),
+        (dict(video="ep.gif", camera="side"), r"camera: expected one of .* got 'side'"),
     ],
 )
 def test_reference_errors(kw, message):
