@@ -118,9 +118,9 @@ def validate(cfg: TrainConfig) -> None:
 
 
 def parse_task_overrides(items: tuple[str, ...]) -> tuple[tuple[str, Any], ...]:
-    """`("episode_length=100",)` -> `(("episode_length", 100),)`, sorted by field
-    (hashable, for the cached env); the fields themselves are checked by
-    `registry.make`."""
+    """`("episode_length=100",)` -> `(("episode_length", 100),)`, sorted by
+    field; the fields themselves are checked by `registry.make` (a nested
+    config as a JSON object of the fields to change: `scales={"collision": 2}`)."""
     out = {}
     for item in items:
         name, sep, raw = item.partition("=")
@@ -415,16 +415,16 @@ def build(cfg: TrainConfig, algo_cfg: Any):
         f"devices: asked for {cfg.devices}, {jax.device_count()} available; on CPU set "
         f"XLA_FLAGS=--xla_force_host_platform_device_count={cfg.devices}",
     )
-    overrides = parse_task_overrides(cfg.task_overrides)
-    env, learner = _env_and_learner(registry.resolve(cfg.task), cfg.backend, cfg.algo, algo_cfg, overrides)
+    env, learner = _env_and_learner(registry.resolve(cfg.task), cfg.backend, cfg.algo, algo_cfg, cfg.task_overrides)
     return cfg, module, algo_cfg, env, learner
 
 
 @functools.lru_cache(maxsize=4)
-def _env_and_learner(task: str, backend: str, algo: str, algo_cfg: Any, overrides: tuple = ()):
+def _env_and_learner(task: str, backend: str, algo: str, algo_cfg: Any, task_overrides: tuple[str, ...] = ()):
     """Cached, so runs of one config in a process (a resume, eval after
-    train) share the compiled model and the jitted functions below."""
-    env = registry.make(task, backend=backend, **dict(overrides))
+    train) share the compiled model and the jitted functions below; keyed
+    by the overrides as written, since a parsed JSON value may be a dict."""
+    env = registry.make(task, backend=backend, **dict(parse_task_overrides(task_overrides)))
     return env, algorithms.get(algo).make_learner(algo_cfg, env)  # ValueError on a task/algo mismatch
 
 

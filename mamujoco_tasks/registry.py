@@ -6,8 +6,10 @@ reset adds a new version (keeping the old one constructible where cheap) and
 a line in CHANGELOG.md.
 
 `make("navigation-6", backend="mjx", episode_length=50)` builds the task
-with those config overrides; nested config fields are dataclasses and can be
-given whole (`scales=Scales(...)`).
+with those config overrides; nested config fields are dataclasses, given
+whole (`scales=Scales(...)`) or as a dict of the fields to change
+(`scales={"collision": 2.0}`, as JSON overrides from the command line give
+them); lists become tuples.
 """
 
 from __future__ import annotations
@@ -135,6 +137,37 @@ def default_backend() -> str:
     return "native" if jax.default_backend() == "cpu" else "mjx"
 
 
+def _as_field(task: str, field: str, default, value):
+    """An override in its field's own type: lists as tuples (JSON from the
+    command line has no tuples), a nested config whole or as a dict of the
+    fields to change."""
+    value = _tuples(value)
+    if not dataclasses.is_dataclass(default):
+        return value
+    if isinstance(value, dict):
+        names = {f.name for f in dataclasses.fields(default)}
+        if not set(value) <= names:
+            raise ValueError(
+                f"bad override {field!r} for task {task!r}: {sorted(set(value) - names)} not among "
+                f"the {type(default).__name__} fields {sorted(names)}"
+            )
+        return dataclasses.replace(default, **value)
+    if not isinstance(value, type(default)):
+        raise ValueError(
+            f"bad override {field!r} for task {task!r}: expected a {type(default).__name__} "
+            f"or a dict of its fields, got {value!r}"
+        )
+    return value
+
+
+def _tuples(value):
+    if isinstance(value, list | tuple):
+        return tuple(_tuples(v) for v in value)
+    if isinstance(value, dict):
+        return {k: _tuples(v) for k, v in value.items()}
+    return value
+
+
 def make(name: str, backend: str = "auto", **overrides) -> core.MultiAgentEnv:
     """Builds a registered task. `backend` is "native" (MuJoCo's C engine on
     CPU threads), "mjx", or "auto" (`default_backend()`)."""
@@ -146,7 +179,7 @@ def make(name: str, backend: str = "auto", **overrides) -> core.MultiAgentEnv:
     for k in overrides:
         if k not in fields:
             raise ValueError(f"bad override {k!r} for task {name!r}: config fields are {sorted(fields)}")
-    merged = {**part.keywords, **overrides}
+    merged = {**part.keywords, **{k: _as_field(name, k, getattr(cfg, k), v) for k, v in overrides.items()}}
     try:
         cfg = dataclasses.replace(cfg, **merged)
     except TypeError as e:

@@ -58,6 +58,10 @@ def test_bad_overrides_are_named():
     ]:
         with pytest.raises(ValueError, match=f"^{field} must be {want} \\(m\\), got {value}"):
             mt.make(task, **{field: value})
+    with pytest.raises(ValueError, match="bad override 'scales' .* expected a Scales or a dict of its fields, got 3"):
+        mt.make("navigation-2", scales=3)  # had been taken, to fail inside the first step
+    with pytest.raises(ValueError, match=r"bad override 'scene' .*\['sim_step'\] not among the SceneConfig fields"):
+        mt.make("navigation-2", scene={"sim_step": 0.01})
     with pytest.raises(ValueError, match="ctrl_dt"):
         mt.make("navigation-2", ctrl_dt=0.015)  # not a whole number of physics steps
     with pytest.raises(ValueError, match=r"backend must be one of \['mjx', 'native'\], got 'gpu'"):

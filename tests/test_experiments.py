@@ -18,7 +18,7 @@ import train
 from algorithms import common
 from experiments import launch, presets, stats, update_time
 from experiments.presets import PRESETS, Variant
-from mamujoco_tasks import registry
+from mamujoco_tasks import foraging, registry
 
 # -- config overrides of the scripts -------------------------------------------
 
@@ -479,18 +479,26 @@ def test_task_overrides_reach_the_env_and_survive_config_json(tmp_path):
         total_steps=10,
         runs_dir=str(tmp_path),
         run_name="x",
-        task_overrides=("episode_length=100",),
+        # a nested config as a JSON object of the fields to change, a tuple as a JSON list
+        task_overrides=("episode_length=100", 'scales={"collision": 0.5}', 'team=["hauler", "scout", "scout"]'),
         progress=False,
     )
     s = train.setup(cfg)
-    assert s.env.config.episode_length == 100
-    assert train.load_config(s.run_dir)[0].task_overrides == ("episode_length=100",)
+    want = (100, foraging.Scales(food=1.0, collision=0.5), ("hauler", "scout", "scout"))
+    assert (s.env.config.episode_length, s.env.config.scales, s.env.config.team) == want
+    assert train.load_config(s.run_dir)[0].task_overrides == cfg.task_overrides
     # What --resume builds (its setup also wants a checkpoint, which this run never wrote):
     resumed_cfg, resumed_algo = train._resumed_configs(train.TrainConfig(resume=s.run_dir), None)
     env = train.build(resumed_cfg, resumed_algo)[3]
-    assert resumed_cfg.task_overrides == ("episode_length=100",) and env.config.episode_length == 100
+    assert resumed_cfg.task_overrides == cfg.task_overrides
+    assert (env.config.episode_length, env.config.scales, env.config.team) == want
     with pytest.raises(ValueError, match="bad override 'episode_len'"):
         train.setup(dataclasses.replace(cfg, run_name="y", task_overrides=("episode_len=100",)))
+    with pytest.raises(ValueError, match=r"bad override 'scales' .*\['colision'\] not among the Scales fields"):
+        train.setup(dataclasses.replace(cfg, run_name="y", task_overrides=('scales={"colision": 0.5}',)))
+    with pytest.raises(ValueError, match="bad override 'scales' .* expected a Scales or a dict of its fields, got 2"):
+        train.setup(dataclasses.replace(cfg, run_name="y", task_overrides=("scales=2",)))
+    assert not os.path.exists(tmp_path / "y")
     with pytest.raises(ValueError, match="task_overrides: expected field=value"):
         train.validate(dataclasses.replace(cfg, task_overrides=("episode_length",)))
 
