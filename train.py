@@ -415,7 +415,8 @@ def build(cfg: TrainConfig, algo_cfg: Any):
         f"devices: asked for {cfg.devices}, {jax.device_count()} available; on CPU set "
         f"XLA_FLAGS=--xla_force_host_platform_device_count={cfg.devices}",
     )
-    env, learner = _env_and_learner(registry.resolve(cfg.task), cfg.backend, cfg.algo, algo_cfg, cfg.task_overrides)
+    overrides = tuple(cfg.task_overrides)  # hashable, for the cache
+    env, learner = _env_and_learner(registry.resolve(cfg.task), cfg.backend, cfg.algo, algo_cfg, overrides)
     return cfg, module, algo_cfg, env, learner
 
 
