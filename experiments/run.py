@@ -72,6 +72,13 @@ def main(argv=None) -> list[launch.Outcome]:
     preset = PRESETS[args.preset]
     if args.steps is not None and args.steps < 1:
         p.error(f"--steps must be >= 1, got {args.steps}")
+    if args.seeds is not None and (min(args.seeds) < 0 or len(set(args.seeds)) < len(args.seeds)):
+        p.error(f"--seeds must be distinct and >= 0, got {args.seeds}")
+    if args.ray_cpus is not None and args.ray_cpus < 1:
+        p.error(f"--ray-cpus must be >= 1, got {args.ray_cpus}")
+    for name in ("cpus_per_run", "gpus_per_run"):
+        if getattr(args, name) < 0:
+            p.error(f"--{name.replace('_', '-')} must be >= 0, got {getattr(args, name)}")
     steps = args.steps or (preset.full_steps if args.full else preset.cpu_steps)
     seeds = tuple(args.seeds or preset.seeds)
     results_dir = os.path.join(args.results_dir, args.preset)

@@ -399,6 +399,25 @@ def test_list_gives_each_preset_its_estimate_and_its_caveat(capsys):
     assert "at the default update work, its batch_size, updates_per_iteration not counted" in lines["tune-nav2-ratio"]
 
 
+@pytest.mark.parametrize(
+    "args, message",
+    [
+        (["--steps", "0"], "--steps must be >= 1, got 0"),
+        (["--seeds", "0", "0"], r"--seeds must be distinct and >= 0, got \[0, 0\]"),
+        (["--seeds", "-1"], r"--seeds must be distinct and >= 0, got \[-1\]"),
+        (["--launcher", "ray", "--ray-cpus", "0"], "--ray-cpus must be >= 1, got 0"),
+        (["--cpus-per-run", "-1"], "--cpus-per-run must be >= 0, got -1.0"),
+    ],
+)
+def test_run_names_a_bad_argument_before_anything_runs(args, message, capsys, monkeypatch):
+    from experiments import run
+
+    monkeypatch.setattr(launch, "run_grid", lambda *a, **k: pytest.fail("a run started"))
+    with pytest.raises(SystemExit) as e:
+        run.main(["smoke", *args])
+    assert e.value.code == 2 and re.search(message, capsys.readouterr().err)
+
+
 def test_report_only_tables_the_finished_runs_and_runs_none(tmp_path, monkeypatch):
     from experiments import run
 
