@@ -75,17 +75,18 @@ TASKS = {
 }
 
 
-def _aliases() -> dict[str, str]:
-    """Unversioned name -> its latest versioned id."""
-    latest: dict[str, tuple[int, str]] = {}
+def _versions() -> dict[str, list[int]]:
+    """Unversioned name -> its versions, in order."""
+    versions: dict[str, list[int]] = {}
     for tid in TASKS:
         base, _, v = tid.rpartition("-v")
-        if base not in latest or int(v) > latest[base][0]:
-            latest[base] = (int(v), tid)
-    return {base: tid for base, (_, tid) in latest.items()}
+        versions.setdefault(base, []).append(int(v))
+    return {base: sorted(vs) for base, vs in versions.items()}
 
 
-ALIASES = _aliases()
+VERSIONS = _versions()
+ALIASES = {base: f"{base}-v{vs[-1]}" for base, vs in VERSIONS.items()}
+"""Unversioned name -> its latest versioned id."""
 
 
 def registered_tasks() -> list[str]:
@@ -118,9 +119,8 @@ def _hint(name: str) -> str:
     base, sep, version = name.rpartition("-v")
     if not (sep and version.isdigit()):
         base = name
-    if base in ALIASES:
-        versions = sorted(int(tid.rpartition("-v")[2]) for tid in TASKS if tid.rpartition("-v")[0] == base)
-        return f"{base!r} has versions {', '.join(f'v{v}' for v in versions)}"
+    if base in VERSIONS:
+        return f"{base!r} has versions {', '.join(f'v{v}' for v in VERSIONS[base])}"
     shape = _shape(base)
     numbers = [tuple(map(int, re.findall(r"\d+", b))) for b in ALIASES if _shape(b) == shape]
     if numbers:
