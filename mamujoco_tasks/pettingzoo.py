@@ -41,7 +41,7 @@ import jax
 import numpy as np
 import pettingzoo
 
-from mamujoco_tasks import registry
+from mamujoco_tasks import registry, render
 from mamujoco_tasks.core import MultiAgentEnv, State
 
 RENDER_MODES = ("rgb_array",)
@@ -94,8 +94,10 @@ class ParallelEnv(pettingzoo.ParallelEnv):
             )
         if render_mode is not None and render_mode not in RENDER_MODES:
             raise ValueError(f"render_mode: expected None or one of {list(RENDER_MODES)}, got {render_mode!r}")
-        if len(render_size) != 2:
+        if not isinstance(render_size, (tuple, list)) or len(render_size) != 2:
             raise ValueError(f"render_size: expected (width, height), got {render_size!r}")
+        render.check_size(*render_size, names=("render_size[0] (width)", "render_size[1] (height)"))
+        render.check_camera(getattr(env, "unwrapped", env).mj_model, render_camera, name="render_camera")
         self.env = env
         self.render_mode = render_mode
         self.render_size = tuple(int(v) for v in render_size)
@@ -250,8 +252,6 @@ class ParallelEnv(pettingzoo.ParallelEnv):
         if self._state is None:
             raise RuntimeError("render() before reset(): call reset() first")
         if self._renderer is None:
-            from mamujoco_tasks import render
-
             width, height = self.render_size
             self._renderer = render.Renderer(self.env, width=width, height=height)
         return self._renderer.frame(self._state, self.render_camera)

@@ -376,18 +376,22 @@ class Renderer:
         return cam
 
 
-def check_size(width: int, height: int) -> None:
-    """Raises ValueError unless both are positive ints (pixels)."""
-    for name, v in (("width", width), ("height", height)):
-        if not isinstance(v, (int, np.integer)) or v < 1:
+def check_size(width: int, height: int, names: tuple[str, str] = ("width", "height")) -> None:
+    """Raises ValueError unless both are positive ints (pixels), naming the
+    caller's argument for each (`names`)."""
+    for name, v in zip(names, (width, height)):
+        if not isinstance(v, (int, np.integer)) or isinstance(v, bool) or v < 1:
             raise ValueError(f"{name}: expected a positive int, got {v!r}")
 
 
-def check_camera(model: mujoco.MjModel, camera: str) -> None:
-    """Raises ValueError unless `camera` is one of `CAMERAS` or a camera of `model`."""
-    if camera not in CAMERAS and mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_CAMERA, camera) < 0:
+def check_camera(model: mujoco.MjModel, camera: str, name: str = "camera") -> None:
+    """Raises ValueError unless `camera` is one of `CAMERAS` or a camera of
+    `model`, naming the caller's argument (`name`)."""
+    if not isinstance(camera, str) or (
+        camera not in CAMERAS and mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_CAMERA, camera) < 0
+    ):
         names = [model.camera(i).name for i in range(model.ncam)]
-        raise ValueError(f"camera: expected one of {list(CAMERAS)} or a model camera {names}, got {camera!r}")
+        raise ValueError(f"{name}: expected one of {list(CAMERAS)} or a model camera {names}, got {camera!r}")
 
 
 def _add_geom(scn: mujoco.MjvScene, o: Any) -> None:

@@ -146,5 +146,13 @@ def test_pettingzoo_rgb_array():
     env.close()
     assert a.shape == b.shape == (H, W, 3) and a.dtype == np.uint8
     assert a.std() > 20 and _changed(a, b) > 10
-    with pytest.raises(ValueError, match="render_mode"):
-        parallel_env("navigation-2", render_mode="human")
+    # named when the env is made, not at the first frame (320.5 had been cut to 320)
+    for kw, message in (
+        ({"render_mode": "human"}, "render_mode"),
+        ({"render_size": (0, H)}, r"render_size\[0\] \(width\): expected a positive int, got 0"),
+        ({"render_size": (W, 240.5)}, r"render_size\[1\] \(height\): expected a positive int, got 240.5"),
+        ({"render_size": W}, r"render_size: expected \(width, height\)"),
+        ({"render_camera": "nope"}, r"render_camera: expected one of \['top', 'track', 'track_first'\]"),
+    ):
+        with pytest.raises(ValueError, match=message):
+            parallel_env("navigation-2", render_mode=kw.pop("render_mode", "rgb_array"), **kw)
