@@ -101,6 +101,8 @@ def prepare(cfg: EvalConfig):
     here is a ValueError (or FileNotFoundError for a run without checkpoints)."""
     if cfg.episodes < 1:
         raise ValueError(f"episodes must be >= 1, got {cfg.episodes}")
+    if cfg.seed < 0:  # the bootstrap's numpy generator takes no negative seed
+        raise ValueError(f"seed must be >= 0, got {cfg.seed}")
     if cfg.video is not None:
         if not cfg.video.lower().endswith((".mp4", ".gif")):
             raise ValueError(f"video: expected a .mp4 or .gif file name, got {cfg.video!r}")

@@ -45,6 +45,7 @@ def test_random_without_checkpoint(capsys):
         (dict(checkpoint="runs/x"), "either --checkpoint"),
         (dict(algo=None, task=None), "either --checkpoint"),
         (dict(step=100), "no checkpoints"),
+        (dict(seed=-1), "seed must be >= 0, got -1"),  # had surfaced after the episodes
         (dict(task="navigaton-2"), "unknown task name"),
         (dict(task_overrides=("no_such_field=1",)), "bad override"),
         # the video's settings, before any episode runs
