@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 from pettingzoo.test import parallel_api_test
 
-from mamujoco_tasks import navigation, registry
+from mamujoco_tasks import navigation
 from mamujoco_tasks.pettingzoo import ParallelEnv, parallel_env
 
 EPISODE = 6
@@ -35,8 +35,6 @@ def test_parallel_api(name, continuous, request):
     if name == "navigation-2":
         env = request.getfixturevalue("nav_continuous" if continuous else "nav")
     else:
-        if continuous and not registry.make(name).continuous_action_dim:
-            pytest.skip(f"{name} has no continuous action variant yet (continuous_action_dim == 0)")
         env = parallel_env(name, episode_length=EPISODE, continuous=continuous)
     low, high = env.env.observation_bounds()
     space = env.observation_space("agent_0")

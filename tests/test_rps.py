@@ -14,7 +14,7 @@ import pytest
 import algorithms
 import learning
 from algorithms import kmeans, rps
-from mamujoco_tasks import make, registry
+from mamujoco_tasks import make
 from mamujoco_tasks.scene import SceneConfig
 
 
@@ -198,10 +198,6 @@ def test_choosing_k_needs_three_agents():
 
 
 # -- smoke: a short run, vmapped over seeds as train.py does ----------------------
-needs_foraging = pytest.mark.skipif(
-    "foraging-2" not in registry.ALIASES, reason="foraging-N is not registered (mamujoco_tasks/foraging.py)"
-)
-
 # The small foraging scene (foraging.config_small): every level 1, fast robots, 50 steps.
 SMOKE = rps.Config(
     num_envs=4,
@@ -224,7 +220,6 @@ def _all_moved(before, after) -> bool:
     return all(float(jnp.abs(a - b).max()) > 0 for a, b in zip(jax.tree.leaves(before), jax.tree.leaves(after)))
 
 
-@needs_foraging
 def test_smoke_vmapped_over_seeds():
     env = make("foraging-small-3", backend="native", check_actions=False, episode_length=5)
     learner = rps.make_learner(SMOKE, env)
@@ -276,7 +271,6 @@ LEARN = rps.Config(
 
 
 @pytest.mark.slow
-@needs_foraging
 @learning.BOTH_SEED_SETS
 def test_rps_learns_small_foraging(tmp_path, seeds):
     """5 seeds vmapped in one train.py run on foraging-small-2 (latest
@@ -305,10 +299,6 @@ def test_rps_learns_small_foraging(tmp_path, seeds):
 
 
 # -- roles on a heterogeneous team -----------------------------------------------------
-needs_hetero = pytest.mark.skipif(
-    "foraging-hetero-4" not in registry.ALIASES, reason="foraging-hetero-N is not registered (mamujoco_tasks/teams.py)"
-)
-
 # The small arena and food of foraging-small-N; levels come from the robot types
 # (haulers 2, scouts 1), so max_level is 2, and each type keeps its own wheel speed.
 SMALL_HETERO = dict(
@@ -319,7 +309,6 @@ ROLES = dataclasses.replace(LEARN, num_roles=None, max_roles=3)
 
 
 @pytest.mark.slow
-@needs_hetero
 def test_rps_roles_follow_robot_types():
     """foraging-hetero-4 (agents 0, 1 haulers; 2, 3 scouts) on the small scene,
     800 iterations = 51,200 env steps (about 6 minutes at a load average of 30
