@@ -43,13 +43,45 @@ def _interval_estimates(scores: dict, fn, reps: int, seed: int):
         np.random.set_state(saved)
 
 
+# rliable's `aggregate_iqm` and `probability_of_improvement`, which its
+# bootstrap calls once per resample, go through scipy's `trim_mean` and
+# `mannwhitneyu` (one per task), whose per-call argument handling (signature
+# inspection, NaN policy) is most of their cost: about 0.1 and 0.5 ms a call
+# on the 2-core machine (2026-12-24). The two below compute the same numbers
+# the same way, bit for bit (tests/test_experiments.py compares them with
+# rliable's, ties and unequal run counts included), and rliable's bootstrap
+# draws the resamples as before. The report of the forage-scale grid on the
+# tests' made-up rows took 21.0 s before and 4.6 s after, forage-time's 9.5
+# and 1.3 s, each table unchanged to the byte.
+
+
+def iqm(scores: np.ndarray) -> np.floating:
+    """rliable's `aggregate_iqm`: the 25% trimmed mean over every run and
+    task, with scipy `trim_mean`'s partition and mean."""
+    a = np.ravel(scores)
+    low = int(0.25 * a.size)
+    high = a.size - low
+    return np.mean(np.partition(a, (low, high - 1))[low:high])
+
+
+def improvement(x: np.ndarray, y: np.ndarray) -> np.floating:
+    """rliable's `probability_of_improvement`: per task, the Mann-Whitney U
+    of X over Y (pairs with X above, plus half the ties) over the number of
+    pairs, 0.5 where the two columns are equal; the mean over tasks."""
+    gt = (x[:, None, :] > y[None, :, :]).sum(axis=(0, 1))
+    eq = (x[:, None, :] == y[None, :, :]).sum(axis=(0, 1))
+    p = (gt + 0.5 * eq) / (x.shape[0] * y.shape[0])
+    same = [np.array_equal(x[:, t], y[:, t]) for t in range(x.shape[1])]
+    return np.mean(np.where(same, 0.5, p))
+
+
 def mean_and_iqm(scores: np.ndarray, reps: int = REPS, seed: int = 0) -> dict[str, tuple[float, float, float]]:
     """`{"mean": (point, low, high), "iqm": (...)}` of `scores [seeds, tasks]`,
     95% stratified-bootstrap intervals."""
     _, metrics = _rly()
     scores = _check(scores)
     point, interval = _interval_estimates(
-        {"x": scores}, lambda x: np.array([metrics.aggregate_mean(x), metrics.aggregate_iqm(x)]), reps, seed
+        {"x": scores}, lambda x: np.array([metrics.aggregate_mean(x), iqm(x)]), reps, seed
     )
     p, ci = point["x"], interval["x"]
     return {name: (float(p[i]), float(ci[0, i]), float(ci[1, i])) for i, name in enumerate(("mean", "iqm"))}
@@ -61,9 +93,8 @@ def probability_of_improvement(
     """`(P(X > Y), low, high)`: rliable's probability that a run of X scores
     above a run of Y, averaged over tasks, `x`, `y` `[seeds, tasks]`, with a
     95% stratified-bootstrap interval."""
-    _, metrics = _rly()
     x, y = _check(x), _check(y)
-    point, interval = _interval_estimates({"p": (x, y)}, metrics.probability_of_improvement, reps, seed)
+    point, interval = _interval_estimates({"p": (x, y)}, improvement, reps, seed)
     p, ci = np.ravel(point["p"]), np.ravel(interval["p"])
     return float(p[0]), float(ci[0]), float(ci[1])
 

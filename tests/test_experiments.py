@@ -255,6 +255,25 @@ def test_update_time_of_an_unknown_algorithm_is_an_error_not_a_nan():
     assert launch.precheck(spec).startswith("not run: no update step known for iql")
 
 
+def test_aggregates_equal_rliables_bit_for_bit():
+    _, metrics = stats._rly()
+    rng = np.random.default_rng(0)
+    for trial in range(300):
+        nx, ny, tasks = rng.integers(1, 10, size=3)
+        x, y = rng.normal(size=(nx, tasks)), rng.normal(size=(ny, tasks))
+        if trial % 2:  # ties within and across the two
+            x, y = np.round(3 * x) / 3, np.round(3 * y) / 3
+        if trial % 7 == 0:
+            y = x.copy()
+            y[:, 0] = x[::-1, 0]  # one column equal as a set, not as an array
+        assert stats.iqm(x) == metrics.aggregate_iqm(x), (x,)
+        assert stats.improvement(x, y) == metrics.probability_of_improvement(x, y), (x, y)
+    assert stats.improvement(x, x) == metrics.probability_of_improvement(x, x) == 0.5
+    # hand-worked: per task, U / (3 * 2); task 0: 5 pairs above, 1 tie: 5.5 / 6; task 1: 0 / 6
+    x, y = np.array([[1.0, 0.0], [2.0, 0.0], [3.0, 0.0]]), np.array([[1.0, 1.0], [0.0, 1.0]])
+    assert stats.improvement(x, y) == pytest.approx((5.5 / 6 + 0.0) / 2)
+
+
 def test_statistics_on_hand_values():
     x = np.array([[1.0], [2.0], [3.0], [4.0], [100.0]])
     m = stats.mean_and_iqm(x, reps=500)
