@@ -8,7 +8,8 @@
 The loop (after PureJaxRL, cut into chunks so the host can log, evaluate and
 checkpoint): `learner = module.make_learner(algo_config, env)`, one runner
 per seed from `jax.vmap(learner.init)`, then chunk after chunk of
-`lax.scan(learner.iterate)` vmapped over seeds. Chunk boundaries sit at
+`learner.iterate` in one compiled loop, vmapped over seeds (one program for
+every chunk, the last and shorter one too). Chunk boundaries sit at
 multiples of `iterations_per_chunk` (from `log_every`), evaluations and
 checkpoints happen only there, so a resumed run retraces the same chunks as
 one that was never stopped and ends with the same runner.
@@ -71,7 +72,7 @@ class TrainConfig:
     checkpoint_every: int = 100_000
     """Env steps between checkpoints (at the next chunk boundary); 0: only at the end."""
     log_every: int = 10_000
-    """Env steps per chunk: one jitted scan, one log row and one progress-bar update each."""
+    """Env steps per chunk: one run of the compiled loop, one log row and one progress-bar update each."""
     run_name: str | None = None
     """Run directory name under `runs_dir`; default <task>__<algo>__s<seeds>__<time>."""
     runs_dir: str = "runs"
@@ -524,7 +525,7 @@ def run(s: Setup) -> TrainResult:
         while iteration < schedule.total_iterations:
             end = schedule.chunk_end(iteration)
             t0 = time.perf_counter()
-            runner, metrics = run_chunk(runner, end - iteration)
+            runner, metrics = run_chunk(runner, end - iteration, schedule.iterations_per_chunk)
             metrics = jax.tree.map(lambda x: np.asarray(x).mean(axis=1), metrics)  # [S]: mean over the chunk
             dt = time.perf_counter() - t0
             before, iteration = schedule.steps(iteration), end

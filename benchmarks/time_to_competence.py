@@ -90,10 +90,8 @@ def measure(algo: str, a: Args) -> dict:
     spi = learner.steps_per_iteration
     while steps < a.budget:
         n = min(per, -(-(a.budget - steps) // spi))  # the last chunk stops at the budget
-        if n != per:
-            jax.block_until_ready(run(runner, n))  # compiles the shorter chunk, untimed, on a copy
         t0 = time.perf_counter()
-        runner, _ = jax.block_until_ready(run(runner, n))
+        runner, _ = jax.block_until_ready(run(runner, n, per))  # a shorter chunk in the same program
         trained += time.perf_counter() - t0
         steps += n * spi
         s = np.asarray(score(learner.policy_params(runner), eval_keys)["normalised_score"])

@@ -243,6 +243,40 @@ def test_run_writes_csv_tensorboard_config_and_checkpoints(uninterrupted):
     assert uninterrupted.eval["eval/return"].shape == (1,)
 
 
+def test_a_shorter_chunk_runs_in_the_same_program_and_equals_a_scan(uninterrupted, tmp_path):
+    # The tiny runs' chunk program (10 iterations; compiled by the run above and
+    # cached by train.compiled): a chunk of 10, then a run's last, shorter chunk
+    # of 3, against one lax.scan of all 13.
+    cfg, module, _, env, learner = train.build(tiny_cfg(tmp_path, "chunks"), TINY_ALGO)
+    _, init, run, _ = train.compiled(learner, module.make_learner, env, 1, cfg.eval_episodes)
+    start = init(common.seed_keys(train.run_seeds(cfg))[0])  # the run above: seed 3
+    got_a, got_ma = run(start, 10, 10)
+    jax.tree.map(lambda m: m[:, :3], got_ma)  # the metrics' slices compile their own small programs, here
+    compiles = []
+
+    def on_event(name, secs, **kw):
+        if name == "/jax/core/compile/backend_compile_duration":
+            compiles.append(secs)
+
+    jax.monitoring.register_event_duration_secs_listener(on_event)
+    try:
+        got_b, got_mb = jax.block_until_ready(run(got_a, 3, 10))
+    finally:
+        jax.monitoring.unregister_event_duration_listener(on_event)
+    assert compiles == []  # the loop was not compiled again for 3 iterations
+
+    def one_seed(runner):
+        return jax.lax.scan(lambda r, _: learner.iterate(r), runner, None, length=13)
+
+    want, want_m = jax.jit(jax.vmap(one_seed))(start)
+    assert runs.leaves_equal(got_b, want)  # params, optimiser, buffer, env states, keys
+    assert set(got_ma) == set(got_mb) == set(want_m)
+    for k, w in want_m.items():
+        assert np.array_equal(np.concatenate([got_ma[k], got_mb[k]], axis=1), w), k
+    with pytest.raises(ValueError, match="length: expected 1..10 iterations, got 11"):
+        run(got_a, 11, 10)
+
+
 def test_resume_after_a_kill_gives_the_same_run(uninterrupted, tmp_path, monkeypatch):
     # Kill the run while it saves its second checkpoint: chunk 2 was logged but not
     # saved. The resumed run must redo chunk 2 and end exactly as the whole run.
