@@ -57,10 +57,10 @@ def chunk_runner(learner, runner_sharding: Any = None) -> Callable[..., tuple[An
     serves every length up to `max_length` (None: `length`, each length its
     own program). train.py passes its chunk length: a run's last chunk, shorter
     whenever the total is not a whole number of chunks (most runs), had
-    compiled the whole iteration a second time (HMaAC on navigation-3: 21 s
-    of a 20k-step run, measured 2026-12-24). The loop is the same while loop
-    `lax.scan` lowers to, with the same body: runners and metrics equal the
-    scan's bit for bit (tests/test_train.py)."""
+    compiled the whole iteration a second time (the README's 20k-step HMaAC
+    run on navigation-3: 92.7 s before, 76.0 s after, 2026-12-24). The loop
+    is the same while loop `lax.scan` lowers to, with the same body: runners
+    and metrics equal the scan's bit for bit (tests/test_train.py)."""
 
     def one_seed(runner, length, size):
         shapes = jax.eval_shape(learner.iterate, runner)[1]
