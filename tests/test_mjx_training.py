@@ -2,14 +2,15 @@
 accelerator) as it does on the C engine: same seed, same iterations, the same
 parameters to float32 rounding.
 
+train.py's init and chunk loop (`common.chunk_runner`) for one seed.
 IQL's first iterations act almost uniformly at random (epsilon starts at 1),
 so both backends collect the same actions, and their transitions differ only
 by MJX's float32 physics (tests/test_cross_backend.py bounds that). Its
 updates start after 8 env steps, so the comparison covers replay, the TD
 loss and Adam as well as collection. Measured on the 2-core machine
-(2026-12-24): after 12 iterations the parameters had moved 9.1e-3 from their
-initial values on both backends and were 3.8e-6 apart; with the coverage
-reward scaled by 1.05 on the C engine's side only, 2.3e-3 apart, 23 times
+(2026-12-24): after 12 iterations the parameters had moved 9.0e-3 from their
+initial values on both backends and were 4.0e-7 apart; with the coverage
+reward scaled by 1.05 on the C engine's side only, 4.1e-3 apart, 41 times
 the bound.
 
 Both runs share one subprocess with a timeout, as tests/test_mjx_batch.py's
@@ -26,22 +27,21 @@ import numpy as np
 ITERATIONS = 12
 PARAM_TOL = 1e-4  # the two runs' largest parameter difference
 MOVED_MIN = 1e-3  # the updates moved the parameters, so the comparison says something
-TIMEOUT_S = 600  # compiling MJX inside the learner's scan: about 25 s here, more on a loaded machine
+TIMEOUT_S = 600  # compiling MJX inside the learner's loop: about 25 s here, more on a loaded machine
 
 _CHILD = r"""
 import json, sys
 import jax, numpy as np
 import mamujoco_tasks as mt
-from algorithms import iql
+from algorithms import common, iql
 
 iterations = int(sys.argv[1])
 for backend in ("mjx", "native"):
     env = mt.make("navigation-2", backend=backend)
     cfg = iql.Config(num_envs=2, batch_size=8, buffer_size=64, learning_starts=8, updates_per_iteration=1, lr=1e-3)
     learner = iql.make_learner(cfg, env)
-    start = jax.jit(learner.init)(jax.random.key(0))
-    run = jax.jit(lambda r: jax.lax.scan(lambda c, _: learner.iterate(c), r, None, length=iterations))
-    end, metrics = jax.block_until_ready(run(start))
+    start = jax.jit(jax.vmap(learner.init))(common.seed_keys((0,))[0])  # train.py's init and loop, one seed
+    end, metrics = jax.block_until_ready(common.chunk_runner(learner)(start, iterations))
     p0, p1 = (jax.tree.leaves(learner.policy_params(r)) for r in (start, end))
     print(json.dumps({
         "backend": backend,
